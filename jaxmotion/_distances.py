@@ -63,12 +63,25 @@ class Candidates(eqx.Module):
 
 
 class _Clip(NamedTuple):
-    """A clip ready for tiling: frames (edge-padded, input precision) and per-window sums."""
+    """A clip ready for tiling: the operands of the tile products, per frame and per window.
 
-    positions: Array  # (frames, joints, 3), input precision
+    Frame fields have `windows + k - 1` rows, window fields `windows`. Operands are in the working precision,
+    formed in the input's precision from body-scale (centred) coordinates first.
+    """
+
+    joints: Array  # (frames, 2J): [v x̃, v z̃], joints about their frame's floor centroid
+    joints_rotated: Array  # (frames, 2, 2J): [[x̃, z̃], [z̃, −x̃]], for the cosine and the sine sums
+    height: Array  # (frames, J): v ỹ
+    height_plain: Array  # (frames, J): ỹ = y − y0
+    drift: Array  # (windows, 2k): [V u_t dx, V u_t dz], the frame centroids' path about the window's mean
+    drift_rotated: Array  # (windows, 2, 2k): [[dx, dz], [dz, −dx]]
     mean: Array  # (windows, 2): each window's weighted floor centroid (x, z), input precision
     spread: Array  # (windows,): S, working precision
     valid: Array  # (windows,): False on padding
+
+
+_FRAME_FIELDS = ("joints", "joints_rotated", "height", "height_plain")
+_WINDOW_FIELDS = ("drift", "drift_rotated", "mean", "spread", "valid")
 
 
 class _Weights(NamedTuple):
@@ -133,7 +146,7 @@ def _diagonal_sums(m: Array, k: int, u: Array | None) -> Array:
 
 
 def _prepare(positions: Array, count: int, halo: int, k: int, w: _Weights, y0: Array, dt) -> _Clip:
-    """Pad a clip so that its windows `-halo .. count + halo - 1` exist, and compute per-window sums."""
+    """Pad a clip so that its windows `-halo .. count + halo - 1` exist, and compute its tile operands."""
     frames = positions.shape[0]
     n = frames - k + 1
     padded = jnp.pad(positions, ((halo, count + halo - n), (0, 0), (0, 0)), mode="edge")
@@ -145,30 +158,35 @@ def _prepare(positions: Array, count: int, halo: int, k: int, w: _Weights, y0: A
     v_total, u_total = jnp.sum(v), jnp.sum(u)
     floor = padded[..., 0::2]
     centre = jnp.einsum("fjd,j->fd", floor, v) / v_total
-    # Spread about each frame's own centroid, then the centroid's spread over the window: positive sums of
+    # Joints about their frame's centroid, and each window's centroid path about the window's mean: sums of
     # body-scale terms, whatever the clip's distance from the origin.
-    within = jnp.sum((floor - centre[:, None, :]) ** 2, axis=-1) @ v + (padded[..., 1] - y0) ** 2 @ v
+    local = floor - centre[:, None, :]
+    y = padded[..., 1] - y0
+    within = jnp.sum(local**2, axis=-1) @ v + y**2 @ v
     mean = _window_sum(centre, k, u) / u_total
-    drift = sum(u[t] * jnp.sum((centre[t : t + windows] - mean) ** 2, axis=-1) for t in range(k))
-    spread = _window_sum(within, k, u) + v_total * drift
-    return _Clip(padded, mean, spread.astype(dt), valid)
+    drift = jnp.stack([centre[t : t + windows] - mean for t in range(k)], axis=1)  # (windows, k, 2)
+    spread = _window_sum(within, k, u) + v_total * jnp.einsum("t,wtd->w", u, drift**2)
+    x, z = local[..., 0], local[..., 1]
+    dx, dz = drift[..., 0], drift[..., 1]
+    weight = (v_total * u)[None, :]
+    return _Clip(
+        joints=(jnp.concatenate([x, z], axis=1) * jnp.tile(v, 2)[None, :]).astype(dt),
+        joints_rotated=jnp.stack(
+            [jnp.concatenate([x, z], axis=1), jnp.concatenate([z, -x], axis=1)], axis=1
+        ).astype(dt),
+        height=(y * v[None, :]).astype(dt),
+        height_plain=y.astype(dt),
+        drift=jnp.concatenate([weight * dx, weight * dz], axis=1).astype(dt),
+        drift_rotated=jnp.stack(
+            [jnp.concatenate([dx, dz], axis=1), jnp.concatenate([dz, -dx], axis=1)], axis=1
+        ).astype(dt),
+        mean=mean,
+        spread=spread.astype(dt),
+        valid=valid,
+    )
 
 
-def _frame_local(p, m, v, k: int, dt):
-    """Joints about their frame's centroid `c_f`, and each window's centroid path about its mean: `c_{i+t} − m_i`.
-
-    Both are body-scale wherever the clip is, and cast to `dt` only once small.
-    """
-    floor = p[..., 0::2]
-    vp = v.astype(p.dtype)
-    centre = jnp.einsum("fjd,j->fd", floor, vp) / jnp.sum(vp)
-    joints = (floor - centre[:, None, :]).astype(dt)
-    n = m.shape[0]
-    drift = jnp.stack([centre[t : t + n] - m for t in range(k)], axis=1).astype(dt)
-    return joints, drift
-
-
-def _cross_terms(pa, ma, pb, mb, w: _Weights, y0, k: int, dt):
+def _cross_terms(a: _Clip, b: _Clip, w: _Weights, k: int, dt):
     """The tile's `a`, `b`, `c` (see the module docstring), and the windows' centroids for the alignment.
 
     With joints `x = c_f + x̃` about their frame's centroid (`Σ_J v x̃ = 0`), the centred cross sum splits
@@ -176,32 +194,22 @@ def _cross_terms(pa, ma, pb, mb, w: _Weights, y0, k: int, dt):
     `V Σ_t u (c_{i+t} − m_i)(c'_{j+t} − m'_j)` (one product over the window's frames): no term is larger than
     the body or a window's path, so nothing cancels however far apart the frames of a tile are.
     """
-    ja, drift_a = _frame_local(pa, ma, w.joints, k, dt)
-    jb, drift_b = _frame_local(pb, mb, w.joints, k, dt)
-    v = w.joints.astype(dt)
-    ya, yb = (pa[..., 1] - y0).astype(dt), (pb[..., 1] - y0).astype(dt)
-    # Every product contracts the last axis of row-major operands (an "NT" product, the faster layout).
-    contract = (((1,), (1,)), ((), ()))
-    left = jnp.concatenate([ja[..., 0] * v[None, :], ja[..., 1] * v[None, :]], axis=1)
-    right = jnp.block([[jb[..., 0], jb[..., 1]], [jb[..., 1], -jb[..., 0]]])
-    floor = lax.dot_general(left, right, contract, precision=_PRECISION)
-    height = lax.dot_general(ya * v[None, :], yb, contract, precision=_PRECISION)
-    fb = pb.shape[0]
+    # Products contract the last, contiguous axis of both operands (the faster "NT" layout).
+    rotated, plain = (((1,), (2,)), ((), ())), (((1,), (1,)), ((), ()))
+    # The rotated operands are stored frames first, for slicing; swapped (a small copy) so that the products
+    # come out as (rows, cosine/sine, columns).
+    floor = lax.dot_general(a.joints, jnp.swapaxes(b.joints_rotated, 0, 1), rotated, precision=_PRECISION)
+    height = lax.dot_general(a.height, b.height_plain, plain, precision=_PRECISION)
     u = None if w.frames is None else w.frames.astype(dt)
-    raw = _diagonal_sums(jnp.stack([floor[:, :fb], floor[:, fb:], height]), k, u)
+    raw = _diagonal_sums(jnp.stack([floor[:, 0], floor[:, 1], height]), k, u)
     if u is None:
         raw = raw / k
-    uk = jnp.full((k,), 1 / k, dt) if u is None else u
-    weighted = drift_a * (jnp.sum(v) * uk)[None, :, None]
-    left = jnp.concatenate([weighted[..., 0], weighted[..., 1]], axis=1)
-    right = jnp.block([[drift_b[..., 0], drift_b[..., 1]], [drift_b[..., 1], -drift_b[..., 0]]])
-    path = lax.dot_general(left, right, contract, precision=_PRECISION)
-    nb = mb.shape[0]
-    origin_a = lax.stop_gradient(jnp.mean(ma, axis=0))
-    origin_b = lax.stop_gradient(jnp.mean(mb, axis=0))
-    local_a = (ma - origin_a[None, :]).astype(dt)
-    local_b = (mb - origin_b[None, :]).astype(dt)
-    return raw[0] + path[:, :nb], raw[1] + path[:, nb:], raw[2], (local_a, origin_a), (local_b, origin_b)
+    path = lax.dot_general(a.drift, jnp.swapaxes(b.drift_rotated, 0, 1), rotated, precision=_PRECISION)
+    origin_a = lax.stop_gradient(jnp.mean(a.mean, axis=0))
+    origin_b = lax.stop_gradient(jnp.mean(b.mean, axis=0))
+    local_a = (a.mean - origin_a[None, :]).astype(dt)
+    local_b = (b.mean - origin_b[None, :]).astype(dt)
+    return raw[0] + path[:, 0], raw[1] + path[:, 1], raw[2], (local_a, origin_a), (local_b, origin_b)
 
 
 def _combine(spread_a, spread_b, cos_term, sin_term, height):
@@ -218,9 +226,7 @@ def _combine(spread_a, spread_b, cos_term, sin_term, height):
 
 def _tile(a: _Clip, b: _Clip, w: _Weights, y0, k: int, dt, want_alignment: bool):
     """Distances (and optionally alignments) between every window of tile `a` and every window of tile `b`."""
-    cos_term, sin_term, height, frame_a, frame_b = _cross_terms(
-        a.positions, a.mean, b.positions, b.mean, w, y0, k, dt
-    )
+    cos_term, sin_term, height, frame_a, frame_b = _cross_terms(a, b, w, k, dt)
     d = _combine(a.spread, b.spread, cos_term, sin_term, height)
     if not want_alignment:
         return d, None
@@ -257,11 +263,12 @@ def _alignments(cos_term, sin_term, local_a, origin_a, local_b, origin_b, dt) ->
 
 
 def _slice_clip(clip: _Clip, start, windows: int, k: int) -> _Clip:
-    return _Clip(
-        lax.dynamic_slice_in_dim(clip.positions, start, windows + k - 1),
-        lax.dynamic_slice_in_dim(clip.mean, start, windows),
-        lax.dynamic_slice_in_dim(clip.spread, start, windows),
-        lax.dynamic_slice_in_dim(clip.valid, start, windows),
+    return clip._replace(
+        **{name: lax.dynamic_slice_in_dim(getattr(clip, name), start, windows) for name in _WINDOW_FIELDS},
+        **{
+            name: lax.dynamic_slice_in_dim(getattr(clip, name), start, windows + k - 1)
+            for name in _FRAME_FIELDS
+        },
     )
 
 
@@ -271,24 +278,34 @@ def _tile_starts(total: int, size: int) -> list[int]:
     return [min(start, total - size) for start in range(0, total, size)]
 
 
-def _dense_rows(a: _Clip, b: _Clip, w: _Weights, y0, *, k, rows, cols, dt, want_alignment):
-    """Every row of a device's block against every column of B, tile by tile, written in place."""
-    n, m = a.spread.shape[0], b.spread.shape[0]
-    pairs = [(r, c) for r in _tile_starts(n, rows) for c in _tile_starts(m, cols)]
+def _dense_rows(a: _Clip, b: _Clip, w: _Weights, y0, *, k, rows, cols, dt, want_alignment, symmetric):
+    """Every row of a device's block against every column of B, tile by tile, written in place.
 
-    def compute(pair):
-        return _tile(
-            _slice_clip(a, pair[0], rows, k), _slice_clip(b, pair[1], cols, k), w, y0, k, dt, want_alignment
-        )
+    `symmetric` (A against itself, one block): only the tiles that hold the upper triangle are computed; the
+    lower one is their transpose, since `D[j, i] = D[i, j]` and B's alignment onto A is the inverse of A's
+    onto B. (The transpose is one pass at the end: written tile by tile inside the loop, XLA fuses it into
+    the tile's computation and reads it strided, which costs more than the tile.)
+    """
+    n, m = a.spread.shape[0], b.spread.shape[0]
+    row_starts, col_starts = _tile_starts(n, rows), _tile_starts(m, cols)
+    pairs = [(r, c) for r in row_starts for c in col_starts if not symmetric or c >= r]
 
     def step(out, pair):
-        tile = compute(pair)
+        tile = _tile(
+            _slice_clip(a, pair[0], rows, k), _slice_clip(b, pair[1], cols, k), w, y0, k, dt, want_alignment
+        )
         return jax.tree.map(lambda o, t: lax.dynamic_update_slice(o, t, (pair[0], pair[1])), out, tile), None
 
     zeros = jnp.zeros((n, m), dt)
     out = (zeros, Alignment(zeros, zeros, zeros) if want_alignment else None)
-    out, _ = lax.scan(step, out, jnp.asarray(pairs, dtype=jnp.int32))
-    return out
+    (d, alignment), _ = lax.scan(step, out, jnp.asarray(pairs, dtype=jnp.int32))
+    if symmetric:
+        lower = jnp.arange(n)[:, None] > jnp.arange(m)[None, :]
+        d = jnp.where(lower, d.T, d)
+        if want_alignment:
+            mirrored = jax.tree.map(jnp.transpose, alignment).inverse()
+            alignment = jax.tree.map(lambda x, y: jnp.where(lower, x, y), mirrored, alignment)
+    return d, alignment
 
 
 def _candidate_rows(
@@ -305,9 +322,7 @@ def _candidate_rows(
 
         def terms(c):
             tb = _slice_clip(b, c * cols, cols + 2, k)
-            cos_term, sin_term, height, frame_a, frame_b = _cross_terms(
-                ta.positions, ta.mean, tb.positions, tb.mean, w, y0, k, dt
-            )
+            cos_term, sin_term, height, frame_a, frame_b = _cross_terms(ta, tb, w, k, dt)
             d = _combine(ta.spread, tb.spread, cos_term, sin_term, height)
             return (
                 jnp.where(ta.valid[:, None] & tb.valid[None, :], d, inf),
@@ -412,14 +427,16 @@ def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense:
     else:
         clip_b = clip_a if col_count == devices * per_device else _prepare(a, col_count, halo, k, w, y0, dt)
     length = per_device + 2 * halo
-    blocked = _Clip(
-        row_blocks(clip_a.positions, devices, per_device, length + k - 1),
-        row_blocks(clip_a.mean, devices, per_device, length),
-        row_blocks(clip_a.spread, devices, per_device, length),
-        row_blocks(clip_a.valid, devices, per_device, length),
+    blocked = clip_a._replace(
+        **{name: row_blocks(getattr(clip_a, name), devices, per_device, length) for name in _WINDOW_FIELDS},
+        **{
+            name: row_blocks(getattr(clip_a, name), devices, per_device, length + k - 1)
+            for name in _FRAME_FIELDS
+        },
     )
     first_rows = per_device * jnp.arange(devices)
     return dict(
+        symmetric=not b_given and devices == 1 and rows == cols,
         dt=dt,
         k=k,
         na=na,
@@ -485,6 +502,7 @@ def point_cloud_distance(
         cols=s["cols"],
         dt=s["dt"],
         want_alignment=return_alignment,
+        symmetric=s["symmetric"],
     )
     out = map_row_blocks(kernel, mesh, (s["a"],), (s["b"], s["w"], s["y0"]))
     d, alignment = jax.tree.map(lambda t: t.reshape((-1,) + t.shape[2:])[: s["na"], : s["nb"]], out)
