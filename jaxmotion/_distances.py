@@ -281,10 +281,10 @@ def _tile_starts(total: int, size: int) -> list[int]:
 def _dense_rows(a: _Clip, b: _Clip, w: _Weights, y0, *, k, rows, cols, dt, want_alignment, symmetric):
     """Every row of a device's block against every column of B, tile by tile, written in place.
 
-    `symmetric` (A against itself, one block): only the tiles that hold the upper triangle are computed; the
-    lower one is their transpose, since `D[j, i] = D[i, j]` and B's alignment onto A is the inverse of A's
-    onto B. (The transpose is one pass at the end: written tile by tile inside the loop, XLA fuses it into
-    the tile's computation and reads it strided, which costs more than the tile.)
+    `symmetric` (A against itself, one block, square tiles): only the tiles on and above the diagonal are
+    computed, and each one above it is then copied, transposed, below: `D[j, i] = D[i, j]`, and B's alignment
+    onto A is the inverse of A's onto B. (Copied in a second loop from the finished matrix: transposed
+    inside the first, XLA fuses the tile's whole computation into the strided write, twice as slow.)
     """
     n, m = a.spread.shape[0], b.spread.shape[0]
     row_starts, col_starts = _tile_starts(n, rows), _tile_starts(m, cols)
@@ -296,16 +296,20 @@ def _dense_rows(a: _Clip, b: _Clip, w: _Weights, y0, *, k, rows, cols, dt, want_
         )
         return jax.tree.map(lambda o, t: lax.dynamic_update_slice(o, t, (pair[0], pair[1])), out, tile), None
 
+    def mirror(out, pair):
+        # Tiles overlap only at the end, where the block read here is the one this step writes over.
+        block = jax.tree.map(lambda o: lax.dynamic_slice(o, (pair[0], pair[1]), (rows, cols)), out)
+        d, alignment = jax.tree.map(jnp.transpose, block)
+        tile = (d, None if alignment is None else alignment.inverse())
+        return jax.tree.map(lambda o, t: lax.dynamic_update_slice(o, t, (pair[1], pair[0])), out, tile), None
+
     zeros = jnp.zeros((n, m), dt)
     out = (zeros, Alignment(zeros, zeros, zeros) if want_alignment else None)
-    (d, alignment), _ = lax.scan(step, out, jnp.asarray(pairs, dtype=jnp.int32))
-    if symmetric:
-        lower = jnp.arange(n)[:, None] > jnp.arange(m)[None, :]
-        d = jnp.where(lower, d.T, d)
-        if want_alignment:
-            mirrored = jax.tree.map(jnp.transpose, alignment).inverse()
-            alignment = jax.tree.map(lambda x, y: jnp.where(lower, x, y), mirrored, alignment)
-    return d, alignment
+    out, _ = lax.scan(step, out, jnp.asarray(pairs, dtype=jnp.int32))
+    if symmetric and rows < n:
+        above = [(r, c) for r, c in pairs if c > r]
+        out, _ = lax.scan(mirror, out, jnp.asarray(above, dtype=jnp.int32))
+    return out
 
 
 def _candidate_rows(
