@@ -59,11 +59,6 @@ class Alignment(eqx.Module):
                 f"z0 {jnp.shape(self.z0)}"
             )
 
-    def inverse(self) -> "Alignment":
-        """The inverse motion, `q ↦ R_y(−θ) (q − (x0, 0, z0))`, elementwise for an array of alignments."""
-        c, s = jnp.cos(self.theta), jnp.sin(self.theta)
-        return Alignment(-self.theta, -(c * self.x0 - s * self.z0), -(s * self.x0 + c * self.z0))
-
     def apply(self, points: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3"]:
         """Move points by this (single, scalar) alignment.
 

@@ -281,10 +281,10 @@ def _tile_starts(total: int, size: int) -> list[int]:
 def _dense_rows(a: _Clip, b: _Clip, w: _Weights, y0, *, k, rows, cols, dt, want_alignment, symmetric):
     """Every row of a device's block against every column of B, tile by tile, written in place.
 
-    `symmetric` (A against itself, one block, square tiles): only the tiles on and above the diagonal are
-    computed, and each one above it is then copied, transposed, below: `D[j, i] = D[i, j]`, and B's alignment
-    onto A is the inverse of A's onto B. (Copied in a second loop from the finished matrix: transposed
-    inside the first, XLA fuses the tile's whole computation into the strided write, twice as slow.)
+    `symmetric` (A against itself, one block, square tiles, no alignments): only the tiles on and above the
+    diagonal are computed, and each one above it is then copied, transposed, below, since `D[j, i] = D[i, j]`.
+    (Copied in a second loop from the finished matrix: transposed inside the first, XLA fuses the tile's
+    whole computation into the strided write, which is slower than computing every tile.)
     """
     n, m = a.spread.shape[0], b.spread.shape[0]
     row_starts, col_starts = _tile_starts(n, rows), _tile_starts(m, cols)
@@ -296,20 +296,17 @@ def _dense_rows(a: _Clip, b: _Clip, w: _Weights, y0, *, k, rows, cols, dt, want_
         )
         return jax.tree.map(lambda o, t: lax.dynamic_update_slice(o, t, (pair[0], pair[1])), out, tile), None
 
-    def mirror(out, pair):
+    def mirror(d, pair):
         # Tiles overlap only at the end, where the block read here is the one this step writes over.
-        block = jax.tree.map(lambda o: lax.dynamic_slice(o, (pair[0], pair[1]), (rows, cols)), out)
-        d, alignment = jax.tree.map(jnp.transpose, block)
-        tile = (d, None if alignment is None else alignment.inverse())
-        return jax.tree.map(lambda o, t: lax.dynamic_update_slice(o, t, (pair[1], pair[0])), out, tile), None
+        block = lax.dynamic_slice(d, (pair[0], pair[1]), (rows, cols))
+        return lax.dynamic_update_slice(d, block.T, (pair[1], pair[0])), None
 
     zeros = jnp.zeros((n, m), dt)
     out = (zeros, Alignment(zeros, zeros, zeros) if want_alignment else None)
-    out, _ = lax.scan(step, out, jnp.asarray(pairs, dtype=jnp.int32))
+    d, alignment = lax.scan(step, out, jnp.asarray(pairs, dtype=jnp.int32))[0]
     if symmetric and rows < n:
-        above = [(r, c) for r, c in pairs if c > r]
-        out, _ = lax.scan(mirror, out, jnp.asarray(above, dtype=jnp.int32))
-    return out
+        d, _ = lax.scan(mirror, d, jnp.asarray([(r, c) for r, c in pairs if c > r], dtype=jnp.int32))
+    return d, alignment
 
 
 def _candidate_rows(
@@ -387,7 +384,9 @@ def _candidate_rows(
     return jax.tree.map(lambda t: t.reshape((row_tiles * rows,) + t.shape[2:]), out)
 
 
-def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense: bool):
+def _setup(
+    a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense: bool, symmetric: bool = False
+):
     """Validate, pad and block both clips; returns what the drivers need."""
     dt = _working_dtype(dtype)
     a = _as_positions("a", a)
@@ -440,7 +439,7 @@ def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense:
     )
     first_rows = per_device * jnp.arange(devices)
     return dict(
-        symmetric=not b_given and devices == 1 and rows == cols,
+        symmetric=symmetric and not b_given and devices == 1 and rows == cols,
         dt=dt,
         k=k,
         na=na,
@@ -498,7 +497,20 @@ def point_cloud_distance(
     `D`, of shape `(frames_a - k + 1, frames_b - k + 1)`; with `return_alignment`, `(D, Alignment)` whose
     fields have that shape too.
     """
-    s = _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense=True)
+    # Mirrored tiles would need the inverse motions, whose trigonometry XLA fuses into the strided copy:
+    # three times slower than computing every tile.
+    s = _setup(
+        a,
+        b,
+        window,
+        joint_weights,
+        frame_weights,
+        dtype,
+        tile,
+        mesh,
+        dense=True,
+        symmetric=not return_alignment,
+    )
     kernel = functools.partial(
         _dense_rows,
         k=s["k"],
