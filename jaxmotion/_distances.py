@@ -36,7 +36,7 @@ from jax import lax
 from jax.sharding import Mesh
 from jaxtyping import Array, Float, Int
 
-from ._alignment import Alignment, rotate_y, safe_atan2, safe_sqrt
+from ._alignment import Alignment, safe_atan2, safe_sqrt
 from ._sharding import device_count, map_row_blocks, row_blocks
 
 _PRECISION = lax.Precision.HIGHEST
@@ -586,16 +586,21 @@ def point_cloud_candidates(
 
 
 def _momentum_rows(pa, la, theta, pb, lb, *, dt):
+    """Both distances for a block of rows, component by component: each output entry is formed once, in one
+    fused pass, without materialising B's (rotated) vectors per pair."""
     pa, la, pb, lb = (x.astype(dt) for x in (pa, la, pb, lb))
-    shape = (pa.shape[0], pb.shape[0], 3)
-    pb, lb = jnp.broadcast_to(pb[None], shape), jnp.broadcast_to(lb[None], shape)
     if theta is not None:
         theta = theta.astype(dt)
-        pb, lb = rotate_y(pb, theta), rotate_y(lb, theta)
-    # The difference is formed before squaring: no cancellation between |p_A|² and |p_B|² near a match.
-    linear = safe_sqrt(jnp.sum((pa[:, None, :] - pb) ** 2, axis=-1))
-    angular = safe_sqrt(jnp.sum((la[:, None, :] - lb) ** 2, axis=-1))
-    return linear, angular
+        c, s = jnp.cos(theta), jnp.sin(theta)
+
+    def distance(x, y):
+        (xx, xy, xz), (yx, yy, yz) = (x[:, d : d + 1] for d in range(3)), (y[None, :, d] for d in range(3))
+        if theta is not None:
+            yx, yz = c * yx + s * yz, c * yz - s * yx
+        # The difference is formed before squaring: no cancellation between |x|² and |y|² near a match.
+        return safe_sqrt((xx - yx) ** 2 + (xy - yy) ** 2 + (xz - yz) ** 2)
+
+    return distance(pa, pb), distance(la, lb)
 
 
 @eqx.filter_jit
