@@ -23,6 +23,12 @@ part (one more matrix product, over the window's k frames), and the per-window s
 common height offset `y0` is the weighted mean height of both clips. Coordinates are centred in the input's
 precision before being cast to the working precision, so float32 results do not depend on where the clips lie
 on the floor (about 1e-7 m² from float64 on the CMU walks, 1 km from the origin too).
+
+Speed. Everything a tile needs that depends on one clip only (the centred joints, laid out for the products,
+and each window's centroid path) is formed once per clip, so a tile is three matrix products, the box sums
+and one elementwise pass. A clip compared with itself computes only the tiles on and above the diagonal and
+copies the rest transposed (`D` is symmetric), about half the work. On the 2-core CPU the kernel runs at
+about 2 to 3 times one `jnp.dot` of the frames' coordinates with themselves (`benchmarks/distances.py`).
 """
 
 import functools
@@ -224,7 +230,7 @@ def _combine(spread_a, spread_b, cos_term, sin_term, height):
     return jnp.maximum(spreads - 2 * height - 2 * safe_sqrt(cos_term**2 + sin_term**2), 0)
 
 
-def _tile(a: _Clip, b: _Clip, w: _Weights, y0, k: int, dt, want_alignment: bool):
+def _tile(a: _Clip, b: _Clip, w: _Weights, k: int, dt, want_alignment: bool):
     """Distances (and optionally alignments) between every window of tile `a` and every window of tile `b`."""
     cos_term, sin_term, height, frame_a, frame_b = _cross_terms(a, b, w, k, dt)
     d = _combine(a.spread, b.spread, cos_term, sin_term, height)
@@ -278,7 +284,7 @@ def _tile_starts(total: int, size: int) -> list[int]:
     return [min(start, total - size) for start in range(0, total, size)]
 
 
-def _dense_rows(a: _Clip, b: _Clip, w: _Weights, y0, *, k, rows, cols, dt, want_alignment, symmetric):
+def _dense_rows(a: _Clip, b: _Clip, w: _Weights, *, k, rows, cols, dt, want_alignment, symmetric):
     """Every row of a device's block against every column of B, tile by tile, written in place.
 
     `symmetric` (A against itself, one block, square tiles, no alignments): only the tiles on and above the
@@ -292,7 +298,7 @@ def _dense_rows(a: _Clip, b: _Clip, w: _Weights, y0, *, k, rows, cols, dt, want_
 
     def step(out, pair):
         tile = _tile(
-            _slice_clip(a, pair[0], rows, k), _slice_clip(b, pair[1], cols, k), w, y0, k, dt, want_alignment
+            _slice_clip(a, pair[0], rows, k), _slice_clip(b, pair[1], cols, k), w, k, dt, want_alignment
         )
         return jax.tree.map(lambda o, t: lax.dynamic_update_slice(o, t, (pair[0], pair[1])), out, tile), None
 
@@ -310,7 +316,7 @@ def _dense_rows(a: _Clip, b: _Clip, w: _Weights, y0, *, k, rows, cols, dt, want_
 
 
 def _candidate_rows(
-    a: _Clip, first_row, b: _Clip, w: _Weights, y0, *, k, rows, cols, dt, per_row, threshold, minima, exclude
+    a: _Clip, first_row, b: _Clip, w: _Weights, *, k, rows, cols, dt, per_row, threshold, minima, exclude
 ):
     """Each row's best local minima below `threshold`, scanning B's tiles; tiles carry a one-window halo."""
     row_tiles = (a.spread.shape[0] - 2) // rows
@@ -447,7 +453,6 @@ def _setup(
         rows=rows,
         cols=cols,
         w=w,
-        y0=y0,
         a=blocked,
         b=clip_b,
         firsts=first_rows,
@@ -520,7 +525,7 @@ def point_cloud_distance(
         want_alignment=return_alignment,
         symmetric=s["symmetric"],
     )
-    out = map_row_blocks(kernel, mesh, (s["a"],), (s["b"], s["w"], s["y0"]))
+    out = map_row_blocks(kernel, mesh, (s["a"],), (s["b"], s["w"]))
     d, alignment = jax.tree.map(lambda t: t.reshape((-1,) + t.shape[2:])[: s["na"], : s["nb"]], out)
     return (d, alignment) if return_alignment else d
 
@@ -580,7 +585,7 @@ def point_cloud_candidates(
         minima=minima,
         exclude=exclude,
     )
-    out = map_row_blocks(kernel, mesh, (s["a"], s["firsts"]), (s["b"], s["w"], s["y0"]))
+    out = map_row_blocks(kernel, mesh, (s["a"], s["firsts"]), (s["b"], s["w"]))
     distance, index, alignment = jax.tree.map(lambda t: t.reshape((-1,) + t.shape[2:])[: s["na"]], out)
     return Candidates(distance, index, alignment)
 
