@@ -43,7 +43,7 @@ from jax.sharding import Mesh
 from jaxtyping import Array, Float, Int
 
 from ._alignment import Alignment, safe_atan2, safe_sqrt
-from ._sharding import device_count, map_row_blocks, row_blocks
+from ._sharding import device_count, map_row_blocks, row_blocks, unblock_rows
 
 _PRECISION = lax.Precision.HIGHEST
 
@@ -495,7 +495,8 @@ def point_cloud_distance(
     - `dtype`: working precision, `float32` (default) or `float64`. Coordinates are centred per frame and
         per window in the input's precision first, so float32 keeps absolute errors near 1e-7 m² wherever the
         clips are (see the module notes).
-    - `mesh`: a `jax.sharding.Mesh`; output rows are split into one contiguous block per device.
+    - `mesh`: a `jax.sharding.Mesh`; output rows are split into one contiguous block per device. The result
+        stays sharded by rows when the devices divide its row count (else it is gathered onto every device).
 
     **Returns:**
 
@@ -526,7 +527,7 @@ def point_cloud_distance(
         symmetric=s["symmetric"],
     )
     out = map_row_blocks(kernel, mesh, (s["a"],), (s["b"], s["w"]))
-    d, alignment = jax.tree.map(lambda t: t.reshape((-1,) + t.shape[2:])[: s["na"], : s["nb"]], out)
+    d, alignment = unblock_rows(out, mesh, s["na"], s["nb"])
     return (d, alignment) if return_alignment else d
 
 
@@ -586,7 +587,7 @@ def point_cloud_candidates(
         exclude=exclude,
     )
     out = map_row_blocks(kernel, mesh, (s["a"], s["firsts"]), (s["b"], s["w"]))
-    distance, index, alignment = jax.tree.map(lambda t: t.reshape((-1,) + t.shape[2:])[: s["na"]], out)
+    distance, index, alignment = unblock_rows(out, mesh, s["na"])
     return Candidates(distance, index, alignment)
 
 
@@ -634,7 +635,8 @@ def momentum_distance(
     - `offset`: with `alignment`, which frame of each window is compared (0: the first; `window - 1`: the
         last).
     - `dtype`: working precision, `float32` (default) or `float64`.
-    - `mesh`: a `jax.sharding.Mesh`; rows are split into one contiguous block per device.
+    - `mesh`: a `jax.sharding.Mesh`; rows are split into one contiguous block per device (the result stays
+        sharded when the devices divide its row count, as for `point_cloud_distance`).
 
     **Returns:**
 
@@ -675,4 +677,4 @@ def momentum_distance(
     else:
         kernel = lambda pa, la, pb, lb: _momentum_rows(pa, la, None, pb, lb, dt=dt)
     out = map_row_blocks(kernel, mesh, tuple(blocked), (pb, lb))
-    return jax.tree.map(lambda t: t.reshape((-1,) + t.shape[2:])[:rows], out)
+    return unblock_rows(out, mesh, rows)

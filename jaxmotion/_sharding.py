@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
-from jax.sharding import AxisType, Mesh
+from jax.sharding import AxisType, Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 
@@ -34,6 +34,30 @@ def row_blocks(x: jax.Array, count: int, stride: int, length: int) -> jax.Array:
     return x[index]
 
 
+def _auto(mesh: Mesh) -> Mesh:
+    # Auto axes whatever the mesh says (jax.make_mesh defaults to Explicit): Explicit sharding rejects
+    # row counts that the devices do not divide, and the kernels pad their blocks and then cut the padding off.
+    return Mesh(mesh.devices, mesh.axis_names, axis_types=(AxisType.Auto,) * len(mesh.axis_names))
+
+
+def unblock_rows(tree, mesh: Mesh | None, rows: int, cols: int | None = None):
+    """Merge `map_row_blocks`' blocks into the first `rows` rows (and `cols` columns).
+
+    The result stays sharded by rows when the devices divide `rows`. Otherwise no `jax.Array` can hold it
+    sharded (JAX shards evenly only), and XLA gathers the whole result onto every device, and every host.
+    """
+
+    def merge(t):
+        t = t.reshape((-1,) + t.shape[2:])[:rows]
+        t = t if cols is None else t[:, :cols]
+        if mesh is None or rows % mesh.size:
+            return t
+        mesh_auto = _auto(mesh)
+        return jax.lax.with_sharding_constraint(t, NamedSharding(mesh_auto, P(mesh_auto.axis_names)))
+
+    return jax.tree.map(merge, tree)
+
+
 def map_row_blocks(fn: Callable, mesh: Mesh | None, blocked: tuple, shared: tuple):
     """Run `fn(*blocks, *shared)` on every device's row block.
 
@@ -55,9 +79,7 @@ def map_row_blocks(fn: Callable, mesh: Mesh | None, blocked: tuple, shared: tupl
 
     if mesh is None:
         return per_block(blocked, shared)
-    # Auto axes whatever the mesh says (jax.make_mesh defaults to Explicit): Explicit sharding rejects
-    # row counts that the devices do not divide, and the kernels pad their blocks and then cut the padding off.
-    mesh = Mesh(mesh.devices, mesh.axis_names, axis_types=(AxisType.Auto,) * len(mesh.axis_names))
+    mesh = _auto(mesh)
     rows = P(mesh.axis_names)
     return jax.shard_map(per_block, mesh=mesh, in_specs=(rows, P()), out_specs=rows, check_vma=False)(
         blocked, shared

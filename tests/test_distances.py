@@ -3,6 +3,7 @@
 import json
 import os
 import pathlib
+import socket
 import subprocess
 import sys
 import textwrap
@@ -375,3 +376,54 @@ def test_sharded_over_four_devices_equals_unsharded(clips, tmp_path):
     assert report["dense"] < 1e-12
     assert report["candidates_index"] and report["candidates_distance"] < 1e-12
     assert report["momentum"] < 1e-12 and report["grad"] < 1e-9
+
+
+MULTIHOST = """
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+port, process = sys.argv[2], int(sys.argv[3])
+jax.distributed.initialize(coordinator_address=f"localhost:{port}", num_processes=2, process_id=process)
+import jaxmotion
+data = np.load(sys.argv[1])
+a, b = data["a"], data["b"]
+mesh = jax.make_mesh((jax.device_count(),), ("rows",))
+local = jax.local_devices()[0]
+one = jaxmotion.point_cloud_distance(jax.device_put(a, local), jax.device_put(b, local), window=5, dtype=jnp.float64)
+every = jaxmotion.point_cloud_distance(a, b, window=5, dtype=jnp.float64, mesh=mesh)
+rows = sorted(s.index[0].indices(every.shape[0])[:2] for s in every.addressable_shards)
+error = max(float(np.max(np.abs(np.asarray(s.data) - np.asarray(one)[s.index]))) for s in every.addressable_shards)
+print(json.dumps({"devices": jax.device_count(), "local": jax.local_device_count(), "rows": rows, "error": error}))
+"""
+
+
+def test_rows_split_over_two_processes_with_jax_distributed(clips, tmp_path):
+    # Two processes of two CPU devices each stand in for two hosts: one global mesh of four devices. The
+    # four devices divide A's 48 windows, so D stays sharded: each process holds its own rows only.
+    (a, _, _), (b, _, _) = clips
+    a = a[: 48 + K - 1]
+    np.savez(tmp_path / "clips.npz", a=a, b=b)
+    script = tmp_path / "multihost.py"
+    script.write_text(textwrap.dedent(MULTIHOST))
+    with socket.socket() as probe:
+        probe.bind(("localhost", 0))
+        port = probe.getsockname()[1]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    command = [sys.executable, str(script), str(tmp_path / "clips.npz"), str(port)]
+    workers = [
+        subprocess.Popen(
+            command + [str(i)], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for i in range(2)
+    ]
+    reports = []
+    for worker in workers:
+        stdout, stderr = worker.communicate(timeout=300)
+        assert worker.returncode == 0, stderr[-3000:]
+        reports.append(json.loads(stdout.strip().splitlines()[-1]))
+    assert all(r["devices"] == 4 and r["local"] == 2 and r["error"] < 1e-12 for r in reports)
+    covered = sorted(rows for r in reports for rows in r["rows"])
+    windows = a.shape[0] - K + 1
+    assert covered[0][0] == 0 and covered[-1][1] >= windows
+    assert all(x[1] == y[0] for x, y in zip(covered, covered[1:], strict=False)), covered
