@@ -207,9 +207,11 @@ def _cross_terms(a: _Clip, b: _Clip, w: _Weights, k: int, dt):
     floor = lax.dot_general(a.joints, jnp.swapaxes(b.joints_rotated, 0, 1), rotated, precision=_PRECISION)
     height = lax.dot_general(a.height, b.height_plain, plain, precision=_PRECISION)
     u = None if w.frames is None else w.frames.astype(dt)
-    raw = _diagonal_sums(jnp.stack([floor[:, 0], floor[:, 1], height]), k, u)
+    # Box-summed where the products lie (no stacked copy): the rotation terms as (frames, 2, frames).
+    floor_sums = jnp.moveaxis(_diagonal_sums(jnp.moveaxis(floor, 1, 0), k, u), 0, 1)
+    raw = (floor_sums[:, 0], floor_sums[:, 1], _diagonal_sums(height, k, u))
     if u is None:
-        raw = raw / k
+        raw = tuple(x / k for x in raw)
     path = lax.dot_general(a.drift, jnp.swapaxes(b.drift_rotated, 0, 1), rotated, precision=_PRECISION)
     origin_a = lax.stop_gradient(jnp.mean(a.mean, axis=0))
     origin_b = lax.stop_gradient(jnp.mean(b.mean, axis=0))
