@@ -232,42 +232,44 @@ def _combine(spread_a, spread_b, cos_term, sin_term, height):
     return jnp.maximum(spreads - 2 * height - 2 * safe_sqrt(cos_term**2 + sin_term**2), 0)
 
 
-def _tile(a: _Clip, b: _Clip, w: _Weights, k: int, dt, want_alignment: bool):
-    """Distances (and optionally alignments) between every window of tile `a` and every window of tile `b`."""
+def _tile(a: _Clip, b: _Clip, w: _Weights, k: int, dt, want_alignment: bool, want_inverse: bool = False):
+    """Distances (and optionally alignments) between every window of tile `a` and every window of tile `b`.
+
+    `want_inverse` adds the translations of the inverse motions (A's windows carried onto B's), which a clip
+    compared with itself mirrors below the diagonal.
+    """
     cos_term, sin_term, height, frame_a, frame_b = _cross_terms(a, b, w, k, dt)
     d = _combine(a.spread, b.spread, cos_term, sin_term, height)
     if not want_alignment:
         return d, None
     (local_a, origin_a), (local_b, origin_b) = frame_a, frame_b
-    return d, _alignments(
-        cos_term,
-        sin_term,
-        (local_a[:, 0:1], local_a[:, 1:2]),
-        origin_a,
-        (local_b[None, :, 0], local_b[None, :, 1]),
-        origin_b,
-        dt,
-    )
+    at_a = ((local_a[:, 0:1], local_a[:, 1:2]), origin_a.astype(dt))
+    at_b = ((local_b[None, :, 0], local_b[None, :, 1]), origin_b.astype(dt))
+    theta, c, s = _rotation(cos_term, sin_term)
+    alignment = Alignment(theta, *_shift(c, s, at_a, at_b))
+    return (d, alignment, _shift(c, -s, at_b, at_a)) if want_inverse else (d, alignment)
 
 
-def _alignments(cos_term, sin_term, local_a, origin_a, local_b, origin_b, dt) -> Alignment:
-    """θ = atan2(b, a) and (x0, z0) = m_A − R_y(θ) m_B, in the clips' own (global) coordinates.
-
-    `local_a = (x, z)` and `local_b` are the windows' local centroids, shaped to broadcast against `cos_term`.
-    """
-    theta = safe_atan2(sin_term, cos_term)
-    # cos θ and sin θ without trigonometry: (a, b) / |(a, b)|, and θ = 0 where a = b = 0.
+def _rotation(cos_term, sin_term):
+    """θ = atan2(b, a), and cos θ and sin θ without trigonometry: (a, b) / |(a, b)|, θ = 0 where a = b = 0."""
     radius = safe_sqrt(cos_term**2 + sin_term**2)
     degenerate = radius == 0
     inverse = 1 / jnp.where(degenerate, 1, radius)
     c = jnp.where(degenerate, 1, cos_term * inverse)
     s = jnp.where(degenerate, 0, sin_term * inverse)
-    (ax, az), (bx, bz) = local_a, local_b
-    oa, ob = origin_a.astype(dt), origin_b.astype(dt)
-    # The local frames' origins are moved back separately, so that m_local stays small: m = m_local + origin.
-    x0 = ax - (c * bx + s * bz) + (oa[0] - (c * ob[0] + s * ob[1]))
-    z0 = az - (c * bz - s * bx) + (oa[1] - (c * ob[1] - s * ob[0]))
-    return Alignment(theta, x0, z0)
+    return safe_atan2(sin_term, cos_term), c, s
+
+
+def _shift(c, s, at_p, at_q):
+    """(x0, z0) = m_P − R_y(θ) m_Q in the clips' own (global) coordinates, for windows' centroids given as
+    `((x, z), origin)` with local parts shaped to broadcast against `c`.
+
+    The local frames' origins are moved back separately, so that the local parts stay small.
+    """
+    ((px, pz), op), ((qx, qz), oq) = at_p, at_q
+    x0 = px - (c * qx + s * qz) + (op[0] - (c * oq[0] + s * oq[1]))
+    z0 = pz - (c * qz - s * qx) + (op[1] - (c * oq[1] - s * oq[0]))
+    return x0, z0
 
 
 def _slice_clip(clip: _Clip, start, windows: int, k: int) -> _Clip:
@@ -289,32 +291,49 @@ def _tile_starts(total: int, size: int) -> list[int]:
 def _dense_rows(a: _Clip, b: _Clip, w: _Weights, *, k, rows, cols, dt, want_alignment, symmetric):
     """Every row of a device's block against every column of B, tile by tile, written in place.
 
-    `symmetric` (A against itself, one block, square tiles, no alignments): only the tiles on and above the
-    diagonal are computed, and each one above it is then copied, transposed, below, since `D[j, i] = D[i, j]`.
-    (Copied in a second loop from the finished matrix: transposed inside the first, XLA fuses the tile's
-    whole computation into the strided write, which is slower than computing every tile.)
+    `symmetric` (A against itself, one block, square tiles): only the tiles on and above the diagonal are
+    computed, and each one above it is then copied, transposed, below: `D[j, i] = D[i, j]`, and the motion
+    of the pair `(j, i)` is the inverse of that of `(i, j)`, whose translation the tile computes alongside
+    (without trigonometry). The copies are a second loop over the finished matrices: transposed inside the
+    first, XLA fuses the tile's whole computation into the strided write, which is slower than computing
+    every tile.
     """
     n, m = a.spread.shape[0], b.spread.shape[0]
     row_starts, col_starts = _tile_starts(n, rows), _tile_starts(m, cols)
     pairs = [(r, c) for r in row_starts for c in col_starts if not symmetric or c >= r]
+    inverse = symmetric and want_alignment
+
+    def write(out, tile, at):
+        return jax.tree.map(lambda o, t: lax.dynamic_update_slice(o, t, at), out, tile)
 
     def step(out, pair):
         tile = _tile(
-            _slice_clip(a, pair[0], rows, k), _slice_clip(b, pair[1], cols, k), w, k, dt, want_alignment
+            _slice_clip(a, pair[0], rows, k),
+            _slice_clip(b, pair[1], cols, k),
+            w,
+            k,
+            dt,
+            want_alignment,
+            inverse,
         )
-        return jax.tree.map(lambda o, t: lax.dynamic_update_slice(o, t, (pair[0], pair[1])), out, tile), None
+        return write(out, tile, (pair[0], pair[1])), None
 
-    def mirror(d, pair):
+    def mirror(out, pair):
         # Tiles overlap only at the end, where the block read here is the one this step writes over.
-        block = lax.dynamic_slice(d, (pair[0], pair[1]), (rows, cols))
-        return lax.dynamic_update_slice(d, block.T, (pair[1], pair[0])), None
+        block = jax.tree.map(lambda o: lax.dynamic_slice(o, (pair[0], pair[1]), (rows, cols)).T, out)
+        d, alignment = block[:2]
+        if inverse:
+            alignment = Alignment(-alignment.theta, *block[2])
+        return write(out[:2], (d, alignment), (pair[1], pair[0])) + out[2:], None
 
     zeros = jnp.zeros((n, m), dt)
-    out = (zeros, Alignment(zeros, zeros, zeros) if want_alignment else None)
-    d, alignment = lax.scan(step, out, jnp.asarray(pairs, dtype=jnp.int32))[0]
+    out = (zeros, Alignment(zeros, zeros, zeros)) if want_alignment else (zeros, None)
+    if inverse:
+        out = out + ((zeros, zeros),)
+    out, _ = lax.scan(step, out, jnp.asarray(pairs, dtype=jnp.int32))
     if symmetric and rows < n:
-        d, _ = lax.scan(mirror, d, jnp.asarray([(r, c) for r, c in pairs if c > r], dtype=jnp.int32))
-    return d, alignment
+        out, _ = lax.scan(mirror, out, jnp.asarray([(r, c) for r, c in pairs if c > r], dtype=jnp.int32))
+    return out[:2]
 
 
 def _candidate_rows(
@@ -360,14 +379,16 @@ def _candidate_rows(
             top, local = lax.top_k(-score, per_row)
             (local_a, origin_a), (local_b, origin_b) = frame_a, frame_b
             picked_b = local_b[1:-1][local]
-            align = _alignments(
+            theta, cos_theta, sin_theta = _rotation(
                 jnp.take_along_axis(cos_term[1:-1, 1:-1], local, 1),
                 jnp.take_along_axis(sin_term[1:-1, 1:-1], local, 1),
-                (local_a[1:-1, 0:1], local_a[1:-1, 1:2]),
-                origin_a,
-                (picked_b[..., 0], picked_b[..., 1]),
-                origin_b,
-                dt,
+            )
+            at_a = ((local_a[1:-1, 0:1], local_a[1:-1, 1:2]), origin_a.astype(dt))
+            align = Alignment(
+                theta,
+                *_shift(
+                    cos_theta, sin_theta, at_a, ((picked_b[..., 0], picked_b[..., 1]), origin_b.astype(dt))
+                ),
             )
             merged = (
                 jnp.concatenate([best[0], -top], axis=1),
@@ -392,9 +413,7 @@ def _candidate_rows(
     return jax.tree.map(lambda t: t.reshape((row_tiles * rows,) + t.shape[2:]), out)
 
 
-def _setup(
-    a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense: bool, symmetric: bool = False
-):
+def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense: bool):
     """Validate, pad and block both clips; returns what the drivers need."""
     dt = _working_dtype(dtype)
     a = _as_positions("a", a)
@@ -447,7 +466,7 @@ def _setup(
     )
     first_rows = per_device * jnp.arange(devices)
     return dict(
-        symmetric=symmetric and not b_given and devices == 1 and rows == cols,
+        symmetric=dense and not b_given and devices == 1 and rows == cols,
         dt=dt,
         k=k,
         na=na,
@@ -505,20 +524,7 @@ def point_cloud_distance(
     `D`, of shape `(frames_a - k + 1, frames_b - k + 1)`; with `return_alignment`, `(D, Alignment)` whose
     fields have that shape too.
     """
-    # Mirrored tiles would need the inverse motions, whose trigonometry XLA fuses into the strided copy:
-    # three times slower than computing every tile.
-    s = _setup(
-        a,
-        b,
-        window,
-        joint_weights,
-        frame_weights,
-        dtype,
-        tile,
-        mesh,
-        dense=True,
-        symmetric=not return_alignment,
-    )
+    s = _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense=True)
     kernel = functools.partial(
         _dense_rows,
         k=s["k"],

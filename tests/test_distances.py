@@ -197,8 +197,8 @@ def test_tiled_equals_untiled_and_vmap_equals_loop(clips):
 
 @pytest.mark.parametrize("tile", [512, 7, (7, 5)])
 def test_clip_against_itself_matches_brute_force(clips, tile):
-    # Square tiles take the symmetric path for D (the upper triangle's tiles, overlapping at the end for 7,
-    # then mirrored); (7, 5), and any call for alignments, computes every tile.
+    # Square tiles take the symmetric path (the upper triangle's tiles, overlapping at the end for 7, then
+    # mirrored, the alignments inverted); (7, 5) computes every tile.
     (a, _, _), _ = clips
     ref, theta, x0, z0 = brute_force(a, a, K)
     d = jaxmotion.point_cloud_distance(a, window=K, dtype=jnp.float64, tile=tile)
