@@ -132,22 +132,25 @@ def _window_sum(x: Array, k: int, u: Array | None) -> Array:
 
 
 def _diagonal_sums(m: Array, k: int, u: Array | None) -> Array:
-    """`out[..., i, j] = Σ_t u[t] m[..., i + t, j + t]`, for `m` of shape `(..., n + k - 1, p + k - 1)`.
+    """`out[i, ..., j] = Σ_t u[t] m[i + t, ..., j + t]`, for `m` of shape `(n + k - 1, ..., p + k - 1)`.
 
     Uniform weights (`u=None`) use pairwise doubling: O(log k) adds per entry, each adding like magnitudes.
+    The diagonals run over the first and the last axis, so products shaped (rows, channel, columns) are summed
+    where they lie, without a transposed copy.
     """
-    n, p = m.shape[-2] - k + 1, m.shape[-1] - k + 1
+    n, p = m.shape[0] - k + 1, m.shape[-1] - k + 1
+    window = lambda x, start, rows, cols: x[start : start + rows, ..., start : start + cols]
     if u is not None:
-        return sum(u[t] * m[..., t : t + n, t : t + p] for t in range(k))
+        return sum(u[t] * window(m, t, n, p) for t in range(k))
     out, power, span, offset = None, m, 1, 0
     while True:
         if k & span:
-            piece = power[..., offset : offset + n, offset : offset + p]
+            piece = window(power, offset, n, p)
             out = piece if out is None else out + piece
             offset += span
         if 2 * span > k:
             return out
-        power = power[..., :-span, :-span] + power[..., span:, span:]
+        power = power[:-span, ..., :-span] + power[span:, ..., span:]
         span *= 2
 
 
@@ -207,8 +210,8 @@ def _cross_terms(a: _Clip, b: _Clip, w: _Weights, k: int, dt):
     floor = lax.dot_general(a.joints, jnp.swapaxes(b.joints_rotated, 0, 1), rotated, precision=_PRECISION)
     height = lax.dot_general(a.height, b.height_plain, plain, precision=_PRECISION)
     u = None if w.frames is None else w.frames.astype(dt)
-    # Box-summed where the products lie (no stacked copy): the rotation terms as (frames, 2, frames).
-    floor_sums = jnp.moveaxis(_diagonal_sums(jnp.moveaxis(floor, 1, 0), k, u), 0, 1)
+    # Box-summed where the products lie (no stacked copy): the rotation terms are (frames, 2, frames).
+    floor_sums = _diagonal_sums(floor, k, u)
     raw = (floor_sums[:, 0], floor_sums[:, 1], _diagonal_sums(height, k, u))
     if u is None:
         raw = tuple(x / k for x in raw)
