@@ -340,80 +340,125 @@ def _dense_rows(a: _Clip, b: _Clip, w: _Weights, *, k, rows, cols, dt, want_alig
 
 
 def _candidate_rows(
-    a: _Clip, first_row, b: _Clip, w: _Weights, *, k, rows, cols, dt, per_row, threshold, minima, exclude
+    a: _Clip,
+    first_row,
+    b: _Clip,
+    w: _Weights,
+    *,
+    k,
+    rows,
+    cols,
+    dt,
+    per_row,
+    threshold,
+    minima,
+    exclude,
+    symmetric,
 ):
-    """Each row's best local minima below `threshold`, scanning B's tiles; tiles carry a one-window halo."""
+    """Each row's best local minima below `threshold`, tile by tile; tiles carry a one-window halo.
+
+    Without `symmetric`, every row tile scans B's column tiles. With it (A against itself, one block, square
+    tiles, `minima="2d"`, whose test is the same on the transposed matrix), only the tiles on and above the
+    diagonal are computed, and each also offers its columns' candidates, from the transposed tile, to the rows
+    below: the pair `(j, i)` has `D[i, j]` and the inverse motion.
+    """
     row_tiles = (a.spread.shape[0] - 2) // rows
     col_tiles = (b.spread.shape[0] - 2) // cols
     inf = jnp.asarray(jnp.inf, dt)
+    shifts = (
+        [(1, 0), (1, 2)]
+        if minima == "row"
+        else [(p, q) for p in range(3) for q in range(3) if (p, q) != (1, 1)]
+    )
 
-    def row(r):
-        ta = _slice_clip(a, r * rows, rows + 2, k)
-        i = first_row + r * rows + jnp.arange(rows)
-
-        def terms(c):
-            tb = _slice_clip(b, c * cols, cols + 2, k)
-            cos_term, sin_term, height, frame_a, frame_b = _cross_terms(ta, tb, w, k, dt)
-            d = _combine(ta.spread, tb.spread, cos_term, sin_term, height)
-            return (
-                jnp.where(ta.valid[:, None] & tb.valid[None, :], d, inf),
-                cos_term,
-                sin_term,
-                frame_a,
-                frame_b,
-            )
-
-        shapes = jax.eval_shape(terms, 0)
-
-        def col(best, c):
-            # Computed in a branch so that the tile is materialised: fused into the neighbour comparisons below,
-            # XLA would recompute it once per neighbour.
-            blank = lambda c: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-            d, cos_term, sin_term, frame_a, frame_b = lax.cond(c >= 0, terms, blank, c)
-            centre = d[1:-1, 1:-1]
-            shifts = [(1, 0), (1, 2)] if minima == "row" else [(p, q) for p in range(3) for q in range(3)]
-            keep = centre < threshold
-            for p, q in shifts:
-                if (p, q) != (1, 1):
-                    keep &= centre <= d[p : p + rows, q : q + cols]
-            j = c * cols + jnp.arange(cols)
-            keep &= jnp.abs(i[:, None] - j[None, :]) >= exclude
-            score = jnp.where(keep, centre, inf)
-            top, local = lax.top_k(-score, per_row)
-            (local_a, origin_a), (local_b, origin_b) = frame_a, frame_b
-            picked_b = local_b[1:-1][local]
-            theta, cos_theta, sin_theta = _rotation(
-                jnp.take_along_axis(cos_term[1:-1, 1:-1], local, 1),
-                jnp.take_along_axis(sin_term[1:-1, 1:-1], local, 1),
-            )
-            at_a = ((local_a[1:-1, 0:1], local_a[1:-1, 1:2]), origin_a.astype(dt))
-            align = Alignment(
-                theta,
-                *_shift(
-                    cos_theta, sin_theta, at_a, ((picked_b[..., 0], picked_b[..., 1]), origin_b.astype(dt))
-                ),
-            )
-            merged = (
-                jnp.concatenate([best[0], -top], axis=1),
-                jnp.concatenate(
-                    [best[1], jnp.where(jnp.isfinite(top), c * cols + local, -1).astype(jnp.int32)], axis=1
-                ),
-                jax.tree.map(lambda x, y: jnp.concatenate([x, y], axis=1), best[2], align),
-            )
-            _, order = lax.top_k(-merged[0], per_row)
-            return jax.tree.map(lambda x: jnp.take_along_axis(x, order, 1), merged), None
-
-        zeros = jnp.zeros((rows, per_row), dt)
-        start = (
-            jnp.full((rows, per_row), inf),
-            jnp.full((rows, per_row), -1, jnp.int32),
-            Alignment(zeros, zeros, zeros),
+    def terms(starts):
+        ta = _slice_clip(a, starts[0], rows + 2, k)
+        tb = _slice_clip(b, starts[1], cols + 2, k)
+        cos_term, sin_term, height, frame_a, frame_b = _cross_terms(ta, tb, w, k, dt)
+        d = jnp.where(
+            ta.valid[:, None] & tb.valid[None, :],
+            _combine(ta.spread, tb.spread, cos_term, sin_term, height),
+            inf,
         )
-        best, _ = lax.scan(col, start, jnp.arange(col_tiles))
-        return best
+        return d, cos_term[1:-1, 1:-1], sin_term[1:-1, 1:-1], frame_a, frame_b
 
-    out = lax.map(row, jnp.arange(row_tiles))
-    return jax.tree.map(lambda t: t.reshape((row_tiles * rows,) + t.shape[2:]), out)
+    shapes = jax.eval_shape(terms, jnp.zeros(2, jnp.int32))
+
+    def scored(starts):
+        """The tile's centre: distances where a kept local minimum, else inf; with what the picks need."""
+        # Computed in a branch so that the tile is materialised: fused into the neighbour comparisons below,
+        # XLA would recompute it once per neighbour.
+        blank = lambda _: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+        d, cos_term, sin_term, (local_a, origin_a), (local_b, origin_b) = lax.cond(
+            starts[0] >= 0, terms, blank, starts
+        )
+        centre = d[1:-1, 1:-1]
+        keep = centre < threshold
+        for p, q in shifts:
+            keep &= centre <= d[p : p + rows, q : q + cols]
+        i = first_row + starts[0] + jnp.arange(rows)
+        j = starts[1] + jnp.arange(cols)
+        keep &= jnp.abs(i[:, None] - j[None, :]) >= exclude
+        at_a = (local_a[1:-1], origin_a.astype(dt))
+        at_b = (local_b[1:-1], origin_b.astype(dt))
+        return jnp.where(keep, centre, inf), cos_term, sin_term, at_a, at_b
+
+    def pick(score, cos_term, sin_term, at_p, at_q, offset):
+        """Each row's best `per_row` columns, with the motions carrying Q's windows onto P's."""
+        top, local = lax.top_k(-score, per_row)
+        theta, c, s = _rotation(
+            jnp.take_along_axis(cos_term, local, 1), jnp.take_along_axis(sin_term, local, 1)
+        )
+        (local_p, origin_p), (local_q, origin_q) = at_p, at_q
+        picked = local_q[local]
+        shift = _shift(
+            c, s, ((local_p[:, 0:1], local_p[:, 1:2]), origin_p), ((picked[..., 0], picked[..., 1]), origin_q)
+        )
+        index = jnp.where(jnp.isfinite(top), offset + local, -1).astype(jnp.int32)
+        return -top, index, Alignment(theta, *shift)
+
+    def merge(best, new):
+        merged = jax.tree.map(lambda x, y: jnp.concatenate([x, y], axis=1), best, new)
+        _, order = lax.top_k(-merged[0], per_row)
+        return jax.tree.map(lambda x: jnp.take_along_axis(x, order, 1), merged)
+
+    zeros = jnp.zeros((rows, per_row), dt)
+    empty = (
+        jnp.full((rows, per_row), inf),
+        jnp.full((rows, per_row), -1, jnp.int32),
+        Alignment(zeros, zeros, zeros),
+    )
+
+    if not symmetric:
+
+        def row(r):
+            def col(best, c):
+                score, cos_term, sin_term, at_a, at_b = scored(jnp.stack([r * rows, c * cols]))
+                return merge(best, pick(score, cos_term, sin_term, at_a, at_b, c * cols)), None
+
+            return lax.scan(col, empty, jnp.arange(col_tiles))[0]
+
+        out = lax.map(row, jnp.arange(row_tiles))
+        return jax.tree.map(lambda t: t.reshape((row_tiles * rows,) + t.shape[2:]), out)
+
+    def update(best, start, new):
+        block = jax.tree.map(lambda x: lax.dynamic_slice_in_dim(x, start, rows), best)
+        return jax.tree.map(
+            lambda x, y: lax.dynamic_update_slice_in_dim(x, y, start, 0), best, merge(block, new)
+        )
+
+    def step(best, pair):
+        r, c = pair[0] * rows, pair[1] * rows
+        score, cos_term, sin_term, at_a, at_b = scored(jnp.stack([r, c]))
+        best = update(best, r, pick(score, cos_term, sin_term, at_a, at_b, c))
+        # The columns' view: the transposed tile, the inverse rotation (−θ), A and B swapped; on the diagonal
+        # the rows above already offered these pairs.
+        mirrored = jnp.where(r == c, inf, score.T)
+        return update(best, c, pick(mirrored, cos_term.T, -sin_term.T, at_b, at_a, r)), None
+
+    pairs = [(r, c) for r in range(row_tiles) for c in range(r, col_tiles)]
+    start = jax.tree.map(lambda x: jnp.concatenate([x] * row_tiles), empty)
+    return lax.scan(step, start, jnp.asarray(pairs, dtype=jnp.int32))[0]
 
 
 def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense: bool):
@@ -469,7 +514,7 @@ def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense:
     )
     first_rows = per_device * jnp.arange(devices)
     return dict(
-        symmetric=dense and not b_given and devices == 1 and rows == cols,
+        symmetric=not b_given and devices == 1 and rows == cols,
         dt=dt,
         k=k,
         na=na,
@@ -596,6 +641,7 @@ def point_cloud_candidates(
         threshold=threshold,
         minima=minima,
         exclude=exclude,
+        symmetric=s["symmetric"] and minima == "2d",
     )
     out = map_row_blocks(kernel, mesh, (s["a"], s["firsts"]), (s["b"], s["w"]))
     distance, index, alignment = unblock_rows(out, mesh, s["na"])

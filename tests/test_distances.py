@@ -232,8 +232,13 @@ def brute_candidates(d, per_row, threshold, minima, exclude):
     return out
 
 
-@pytest.mark.parametrize(("minima", "exclude", "same"), [("2d", 0, False), ("row", 3, True)])
-def test_candidates_are_the_dense_matrix_local_minima(clips, minima, exclude, same):
+@pytest.mark.parametrize(
+    ("minima", "exclude", "same", "tile"),
+    [("2d", 0, False, (9, 8)), ("row", 3, True, (9, 8)), ("2d", 0, True, 9)],
+)
+def test_candidates_are_the_dense_matrix_local_minima(clips, minima, exclude, same, tile):
+    # A square tile on a clip against itself with "2d" minima takes the symmetric path (upper tiles only,
+    # each also offering its columns' candidates to the rows below).
     (a, _, _), (b, _, _) = clips
     b = a if same else b
     dense, alignment = jaxmotion.point_cloud_distance(
@@ -249,7 +254,7 @@ def test_candidates_are_the_dense_matrix_local_minima(clips, minima, exclude, sa
         threshold=threshold,
         minima=minima,
         exclude=exclude,
-        tile=(9, 8),
+        tile=tile,
         dtype=jnp.float64,
     )
     expected = brute_candidates(dense, 3, threshold, minima, exclude)
@@ -262,6 +267,7 @@ def test_candidates_are_the_dense_matrix_local_minima(clips, minima, exclude, sa
         cols = np.asarray(found.index[i, :count])
         assert np.allclose(found.alignment.theta[i, :count], alignment.theta[i, cols], atol=1e-10)
         assert np.allclose(found.alignment.x0[i, :count], alignment.x0[i, cols], atol=1e-10)
+        assert np.allclose(found.alignment.z0[i, :count], alignment.z0[i, cols], atol=1e-10)
 
 
 def test_momentum_distance_raw_and_heading_invariant(clips):
