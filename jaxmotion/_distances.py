@@ -26,9 +26,11 @@ on the floor (about 1e-7 m² from float64 on the CMU walks, 1 km from the origin
 
 Speed. Everything a tile needs that depends on one clip only (the centred joints, laid out for the products,
 and each window's centroid path) is formed once per clip, so a tile is three matrix products, the box sums
-and one elementwise pass. A clip compared with itself computes only the tiles on and above the diagonal and
-copies the rest transposed (`D` is symmetric), about half the work. On the 2-core CPU the kernel runs at
-about 2 to 3 times one `jnp.dot` of the frames' coordinates with themselves (`benchmarks/distances.py`).
+and one elementwise pass. A clip compared with itself computes only the tiles on and above the diagonal
+(`D` is symmetric, and the motion of `(j, i)` the inverse of that of `(i, j)`): `point_cloud_distance`
+copies them transposed below, `point_cloud_candidates` (with "2d" minima) lets each tile offer its columns'
+candidates to the rows below. On the 2-core CPU the dense kernel runs at about 2 to 3 times one `jnp.dot` of
+the frames' coordinates with themselves (`benchmarks/distances.py`).
 """
 
 import functools
