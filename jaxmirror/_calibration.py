@@ -91,9 +91,15 @@ def _reprojection(theta, camera: Camera, conic: Conic, scene_points, names, proj
     return jax.vmap(camera.metric_to_pixel)(projection.image_points), projection.ok
 
 
-def _jacobian(theta, camera, conic, scene_points, names, projection_options) -> Float[Array, "m p"]:
-    pixels = lambda t: _reprojection(t, camera, conic, scene_points, names, projection_options)[0].reshape(-1)
-    return jax.jacfwd(pixels)(theta)
+def _jacobian(theta, camera, conic, scene_points, names, projection_options):
+    """J = ∂(pixels)/∂θ, shape (2n, p), with the predicted pixels (n, 2) and visibility (n,) of one trace."""
+
+    def pixels(t):
+        predicted, ok = _reprojection(t, camera, conic, scene_points, names, projection_options)
+        return predicted.reshape(-1), (predicted, ok)
+
+    jacobian, (predicted, ok) = jax.jacfwd(pixels, has_aux=True)(theta)
+    return jacobian, predicted, ok
 
 
 def _inverse_normal_matrix(jacobian: Float[Array, "m p"]) -> tuple[Float[Array, "p p"], Float[Array, ""]]:
@@ -117,13 +123,18 @@ class Calibration(eqx.Module):
     - `camera`: the camera with the estimated centre and focal length (the input camera otherwise).
     - `parameters`: the estimated physical parameters, shape `(p,)`, in the order of `names`.
     - `names`: `("A", "B", "C")`, then `"c1", "c2", "c3"` and `"f"` for the camera parameters fitted (static).
-    - `residuals`: predicted minus observed pixels at the estimate, shape `(n, 2)`.
+    - `residuals`: predicted minus observed pixels at the estimate, shape `(n, 2)`. This field and those
+      below it to `relative_sd` are statistics of the fit: they carry no derivatives (`parameters`, `conic`
+      and `camera` do).
     - `rms_residual`: their root mean square per coordinate, in pixels.
     - `covariance`: σ̂² (JᵀJ)⁻¹ at the estimate, σ̂² = ‖r‖² / (2n − p), shape `(p, p)`.
     - `condition_number`: of J (physical parameters).
     - `visible`: `(n,)`, whether each scene point is seen at the estimate.
+    - `relative_sd`: the standard deviations of A, B, C from `covariance`, relative to their estimates,
+      shape `(3,)`.
     - `result`: a `FitResult`: the solver's result, `rank_deficient` where J has no full rank, `not_visible`
-      where a scene point is not seen at the estimate.
+      where a scene point is not seen at the estimate, `poorly_determined` where a `relative_sd` exceeds
+      `max_relative_sd`.
     - `num_steps`: the solver's steps.
     """
 
@@ -136,6 +147,7 @@ class Calibration(eqx.Module):
     covariance: Float[Array, "p p"]
     condition_number: Float[Array, ""]
     visible: Bool[Array, " n"]
+    relative_sd: Float[Array, " 3"]
     result: FitResult
     num_steps: Int[Array, ""]
 
@@ -150,8 +162,9 @@ def calibrate_conic(
     fit_camera: tuple[str, ...] = (),
     rtol: float = 1e-10,
     atol: float = 1e-10,
-    max_steps: int = 100,
+    max_steps: int = 256,
     max_condition: float = 1e12,
+    max_relative_sd: float = 0.5,
     grid: int = 16,
 ) -> Calibration:
     """Fit A, B, C (and optionally the camera's centre and focal length) by minimising reprojection error.
@@ -169,6 +182,10 @@ def calibrate_conic(
     - `fit_camera`: camera parameters to fit as well: any of `"centre"`, `"focal_length"`.
     - `rtol`, `atol`, `max_steps`: of the Levenberg–Marquardt solver.
     - `max_condition`: a condition number of J above this gives `FitResult.rank_deficient`.
+    - `max_relative_sd`: a standard deviation of A, B or C (from the covariance, relative to the estimate)
+      above this gives `FitResult.poorly_determined`. With a camera on the mirror's axis and one scene curve
+      the cost has a long flat valley: the solver walks far along it (a few hundred steps) to a minimum that
+      may be several times the true A away, and this result says so.
     - `grid`: `forward_project`'s initial-guess grid.
 
     **Returns:**
@@ -182,7 +199,7 @@ def calibrate_conic(
         raise ValueError(f"calibrate_conic: {n} points give {2 * n} residuals for {p} parameters {names}")
     options = {"grid": grid}
     theta0 = _physical(camera, init, names)
-    start = forward_project(camera, init, scene_points, **options)
+    start = forward_project(*jax.lax.stop_gradient((camera, init, scene_points)), **options)
     frame = _frame(start.mirror_points, camera.centre)
     scaling = jax.lax.stop_gradient(_Scaling(frame.pivot, frame.scale, camera.focal_length, theta0, names))
 
@@ -201,19 +218,23 @@ def calibrate_conic(
     def reprojection_residuals(u, observed, scene, context):
         return raw(u, observed, scene, context)[0]
 
+    def with_value(*primals):
+        out, ok = raw(*primals)
+        return out, (out, ok)
+
     def reprojection_jvp(primals, tangents):
-        u, observed, scene, context = primals
-        du, d_observed, d_scene, _ = tangents  # the context is held fixed (stop_gradient)
-        out, ok = raw(u, observed, scene, context)
-        residual = lambda *a: raw(*a)[0]
+        d_observed = tangents[1]
+        # the context (3) is held fixed (stop_gradient); one jacfwd gives the value and both Jacobians
+        argnums = tuple(k for k in (0, 2) if not isinstance(tangents[k], SymbolicZero))
+        if argnums:
+            jacobians, (out, ok) = jax.jacfwd(with_value, argnums=argnums, has_aux=True)(*primals)
+        else:
+            (out, ok), jacobians = raw(*primals), ()
         tangent = jnp.zeros_like(out)
-        if not isinstance(du, SymbolicZero):
-            tangent = tangent + jax.jacfwd(residual)(u, observed, scene, context) @ du
+        for k, jacobian in zip(argnums, jacobians, strict=True):
+            tangent = tangent + jacobian.reshape(out.shape[0], -1) @ tangents[k].reshape(-1)
         if not isinstance(d_observed, SymbolicZero):
             tangent = tangent - jnp.where(ok[:, None], d_observed, 0.0).reshape(-1)
-        if not isinstance(d_scene, SymbolicZero):
-            jacobian = jax.jacfwd(residual, argnums=2)(u, observed, scene, context)
-            tangent = tangent + jacobian.reshape(out.shape[0], -1) @ d_scene.reshape(-1)
         return out, tangent
 
     reprojection_residuals.defjvp(reprojection_jvp, symbolic_zeros=True)
@@ -228,17 +249,26 @@ def calibrate_conic(
         throw=False,
     )
     theta = scaling.to_physical(solution.value)
-    predicted, visible = _reprojection(theta, camera, init, scene_points, names, options)
-    r = predicted - image_points
-    covariance, condition = _inverse_normal_matrix(
-        _jacobian(theta, camera, init, scene_points, names, options)
+    # The fit's statistics carry no derivatives: differentiating them would differentiate forward_project
+    # twice, which only a user of the estimate's own derivatives (they are exact) would pay for.
+    jacobian, predicted, visible = _jacobian(
+        *jax.lax.stop_gradient((theta, camera, init, scene_points)), names, options
     )
+    r = predicted - jax.lax.stop_gradient(image_points)
+    covariance, condition = _inverse_normal_matrix(jacobian)
     dof = max(2 * n - p, 1)
     covariance = covariance * jnp.sum(r * r) / dof
+    abc = jnp.abs(theta[:3])
+    relative_sd = jnp.sqrt(jnp.diagonal(covariance)[:3]) / jnp.where(abc > 0, abc, 1.0)
     result = FitResult.promote(solution.result)
     result = FitResult.where(condition <= max_condition, result, FitResult.rank_deficient)
     result = FitResult.where(
         jnp.all(visible) | (result != FitResult.successful), result, FitResult.not_visible
+    )
+    result = FitResult.where(
+        jnp.all(relative_sd <= max_relative_sd) | (result != FitResult.successful),
+        result,
+        FitResult.poorly_determined,
     )
     fitted_camera, conic = _rebuild(theta, camera, init, names)
     return Calibration(
@@ -251,6 +281,7 @@ def calibrate_conic(
         covariance,
         condition,
         visible,
+        relative_sd,
         result,
         solution.stats["num_steps"],
     )
@@ -289,7 +320,7 @@ def cramer_rao_bound(
         raise ValueError(f"cramer_rao_bound: `scene_points` must have shape (n, 3), got {scene_points.shape}")
     names = _names(tuple(fit_camera))
     theta = _physical(camera, mirror, names)
-    jacobian = _jacobian(theta, camera, mirror, scene_points, names, {"grid": grid})
+    jacobian, _, _ = _jacobian(theta, camera, mirror, scene_points, names, {"grid": grid})
     inverse, _ = _inverse_normal_matrix(jacobian)
     return jnp.asarray(sigma, dtype=float) ** 2 * inverse
 

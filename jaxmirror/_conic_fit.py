@@ -39,6 +39,12 @@ class FitResult(optx.RESULTS):  # pyright: ignore
         "At the solution a mirror point lies behind the camera or off the mirror's sheet, or its scene point "
         "behind the mirror: that reflection cannot be seen, so the fit is not a valid mirror."
     )
+    poorly_determined = (
+        "The solver converged, but the estimate's own standard deviation (from its covariance) exceeds "
+        "`max_relative_sd` of |A|, |B| or |C|: the data do not determine the conic (for example a single scene "
+        "curve seen by a camera on the mirror's axis, where every reflection lies in its ray's meridional "
+        "plane), and the estimate may be far from the truth."
+    )
 
 
 class _Data(eqx.Module):
@@ -262,7 +268,10 @@ def _solve_and_check(residuals, solver, start: _Start, data: _Data, max_steps, m
     frame = _frame(x, data.centre)
     u = jnp.concatenate([_encode(heights, A, B, C, frame), alphas * frame.scale])
     r = residuals(u, (data, frame))
-    singular_values = jnp.linalg.svd(jax.jacfwd(residuals)(u, (data, frame)), compute_uv=False)
+    # a diagnostic: no derivatives (they would differentiate the residuals twice, and an SVD)
+    singular_values = jnp.linalg.svd(
+        jax.jacfwd(residuals)(*jax.lax.stop_gradient((u, (data, frame)))), compute_uv=False
+    )
     smallest = singular_values[-1]
     condition = jnp.where(smallest > 0, singular_values[0] / jnp.where(smallest > 0, smallest, 1.0), jnp.inf)
     normals = _gradient(x, A, B)

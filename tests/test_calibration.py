@@ -8,7 +8,7 @@ import pytest
 
 import jaxmirror as jm
 
-N_POINTS = 40
+N_POINTS = 10  # as in test_conic_fit.py, so that both share forward_project's compilation
 
 
 @pytest.fixture(scope="module")
@@ -28,6 +28,7 @@ def test_noise_free_calibration_recovers_the_mirror(rig):
     camera, mirror, scene, pixels, init = rig
     calibration = jm.calibrate_conic(camera, pixels, scene, init=init)
     assert calibration.result == jm.FitResult.successful
+    assert bool(jnp.all(calibration.relative_sd < 1e-6))
     truth = np.array([float(mirror.A), float(mirror.B), float(mirror.C)])
     np.testing.assert_allclose(calibration.parameters, truth, rtol=1e-8)
     assert float(calibration.rms_residual) < 1e-6
@@ -75,6 +76,34 @@ def test_cramer_rao_bound_matches_a_finite_difference_jacobian(rig):
     jacobian = np.stack(columns, axis=1)
     reference = sigma**2 * np.linalg.inv(jacobian.T @ jacobian)
     np.testing.assert_allclose(bound, reference, rtol=1e-4)
+
+
+def test_one_curve_on_the_axis_is_poorly_determined(rig):
+    """With the camera on the axis one curve hardly fixes the conic: the bound's standard deviation of A,
+    from a finite-difference Jacobian written here, is several times A. The calibration of noisy pixels must
+    not call that a success; off the axis the same data size calibrates with a small spread."""
+    _, _, scene, _, _ = rig
+    camera, mirror = jm.rigs.rig("ellipsoid", off_axis=False)
+    clean = _pixels(camera, mirror, scene)
+    abc = np.array([float(mirror.A), float(mirror.B), float(mirror.C)])
+    columns = []
+    for k, h in enumerate((1e-6, 1e-7, 1e-9)):
+        e = np.zeros(3)
+        e[k] = h
+        plus, minus = (
+            _pixels(camera, jm.Conic(*(abc + e)), scene),
+            _pixels(camera, jm.Conic(*(abc - e)), scene),
+        )
+        columns.append(np.asarray((plus - minus) / (2 * h)).reshape(-1))
+    jacobian = np.stack(columns, axis=1)
+    sd = 0.5 * np.sqrt(np.diag(np.linalg.inv(jacobian.T @ jacobian))) / np.abs(abc)
+    assert sd[0] > 1.0
+    noisy = clean + 0.5 * jax.random.normal(jax.random.key(3), clean.shape)
+    init = jm.Conic(mirror.A * 1.05, mirror.B * 1.01, mirror.C * 0.99)
+    calibration = jm.calibrate_conic(camera, noisy, scene, init=init)
+    assert calibration.result in (jm.FitResult.poorly_determined, jm.FitResult.nonlinear_max_steps_reached)
+    # the flag comes from the estimate's own covariance, which agrees with the bound in order of magnitude
+    assert calibration.relative_sd[0] > 0.5
 
 
 def test_sheet_height_and_surface_error():

@@ -2,6 +2,8 @@
 9×9 system, implicit gradients, degenerate input. Data come from `forward_project` (an independent Newton
 solve of the reflection law) on the rigs of `jaxmirror.rigs`; the truth is the rig's conic."""
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -13,6 +15,7 @@ import jaxmirror as jm
 N_POINTS = 10
 
 
+@functools.cache
 def _data(name: str, off_axis: bool, n: int = N_POINTS):
     camera, mirror = jm.rigs.rig(name, off_axis=off_axis)
     scene = jax.vmap(jm.rigs.segment())(jnp.linspace(0.0, 1.0, n))
@@ -20,6 +23,10 @@ def _data(name: str, off_axis: bool, n: int = N_POINTS):
     assert bool(jnp.all(projection.ok))
     pixels = jax.vmap(camera.metric_to_pixel)(projection.image_points)
     return camera, mirror, pixels, scene, projection
+
+
+def _abc(conic):
+    return jnp.stack([conic.A, conic.B, conic.C])
 
 
 def _relative_errors(conic, mirror):
@@ -51,6 +58,16 @@ def _perturbed_inits(mirror, count, seed):
     return eqx.filter_vmap(make)(mirror.A * factors[:, 0], mirror.B * factors[:, 1], mirror.C * factors[:, 2])
 
 
+@functools.cache
+def _perturbed_fits(name, off_axis):
+    camera, mirror, pixels, scene, _ = _data(name, off_axis)
+    inits = _perturbed_inits(mirror, 100, seed=1)
+    fits = eqx.filter_vmap(lambda init: jm.conic_from_points(camera, pixels, scene, init=init, starts=0))(
+        inits
+    )
+    return inits, fits
+
+
 @pytest.mark.parametrize(
     "name, off_axis, minimum",
     [("ellipsoid", True, 95), ("hyperboloid", True, 95), ("ellipsoid", False, 60)],
@@ -63,10 +80,8 @@ def test_perturbed_starts(name, off_axis, minimum):
     reflection lies in the meridional plane of its ray, so each point fixes one angle instead of two) and
     fewer do (about 75 in 100 measured); but a start that does not converge says so.
     """
-    camera, mirror, pixels, scene, _ = _data(name, off_axis)
-    fits = eqx.filter_vmap(lambda init: jm.conic_from_points(camera, pixels, scene, init=init, starts=0))(
-        _perturbed_inits(mirror, 100, seed=1)
-    )
+    _, mirror, _, _, _ = _data(name, off_axis)
+    _, fits = _perturbed_fits(name, off_axis)
     correct = _relative_errors(fits.conic, mirror) < 1e-8
     successful = np.asarray(fits.result == jm.FitResult.successful)
     assert correct.sum() >= minimum
@@ -111,14 +126,16 @@ def test_implicit_gradient_matches_finite_differences():
 def test_vmap_matches_single_fits():
     camera, mirror, pixels, scene, _ = _data("hyperboloid", True)
     noisy = pixels + 0.3 * jax.random.normal(jax.random.key(2), pixels.shape)
-    inits = _perturbed_inits(mirror, 2, seed=3)
+    # as many starts as in test_perturbed_starts, so that the vmapped fit's compilation is shared
+    inits = _perturbed_inits(mirror, 100, seed=3)
     fits = eqx.filter_vmap(lambda init: jm.conic_from_points(camera, noisy, scene, init=init, starts=0))(
         inits
     )
     for k in range(2):
         init = jax.tree.map(lambda a, k=k: a[k], inits)
         single = jm.conic_from_points(camera, noisy, scene, init=init, starts=0)
-        np.testing.assert_allclose(fits.conic.A[k], single.conic.A, rtol=1e-7)
+        assert single.result == jm.FitResult.successful
+        np.testing.assert_allclose(_abc(fits.conic)[:, k], _abc(single.conic), rtol=1e-7)
 
 
 def test_coincident_points_are_rank_deficient():
