@@ -173,7 +173,9 @@ def _bound(camera, mirror, scene, sigma):
     """
     if scene.shape[0] % CHUNK:
         raise ValueError(f"scene size {scene.shape[0]} is not a multiple of {CHUNK}")
-    chunks = np.asarray(scene).reshape(-1, CHUNK, 3)
+    # Each chunk takes every k-th point, so that it spans every curve: a chunk on one curve, seen from the
+    # axis, has a nearly singular J, and inverting its bound back into information would lose digits.
+    chunks = np.asarray(scene).reshape(CHUNK, -1, 3).transpose(1, 0, 2)
     full = len(chunks) // BATCH * BATCH
     parts = [_batch_information(camera, mirror, chunks[i : i + BATCH]) for i in range(0, full, BATCH)]
     parts += [_information(camera, mirror, c) for c in chunks[full:]]
