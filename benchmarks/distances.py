@@ -58,10 +58,12 @@ def run(frames: np.ndarray, window: int, label: str, *, pairs: int, repeats: int
     )
     rng = np.random.default_rng(0)
     sample = rng.integers(0, windows, size=(pairs, 2))
-    start = time.perf_counter()
-    for i, j in sample:
-        per_pair(frames, frames, i, j, window)
-    loop = (time.perf_counter() - start) / pairs * windows**2
+    def sample_loop():
+        for i, j in sample:
+            per_pair(frames, frames, i, j, window)
+
+    # Best of three passes over the sample, like the kernels' best of several runs.
+    loop = best_time(sample_loop, repeats=3) / pairs * windows**2
 
     flat = jnp.asarray(frames.reshape(n, 3 * joints))
     floor = jax.jit(lambda x: jnp.dot(x, x.T))
@@ -138,7 +140,7 @@ def main(argv=None) -> None:
     clips = CLIPS[:2] if args.quick else CLIPS
     walks = load_walks(args.data, clips)
     frames = np.concatenate(walks)
-    pairs, repeats = (300, 2) if args.quick else (2000, 5)
+    pairs, repeats = (300, 2) if args.quick else (2000, 10)
     run(frames, 40, "120 fps", pairs=pairs, repeats=repeats)
     run(np.concatenate([w[::4] for w in walks]), 10, "30 fps (every 4th frame)", pairs=pairs, repeats=repeats)
     if args.huge:

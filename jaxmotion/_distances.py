@@ -539,7 +539,7 @@ def point_cloud_distance(
     joint_weights: Float[Array, " joints"] | None = None,
     frame_weights: Float[Array, " window"] | None = None,
     return_alignment: bool = False,
-    tile: int | tuple[int, int] = 512,
+    tile: int | tuple[int, int] = 600,
     dtype=jnp.float32,
     mesh: Mesh | None = None,
 ):
@@ -562,7 +562,8 @@ def point_cloud_distance(
         one and `D` is the mean squared distance in m².
     - `return_alignment`: also return every pair's minimising floor motion of B's window onto A's.
     - `tile`: output rows and columns computed at a time (int, or a pair); memory is O(tile²) beyond the
-        output itself.
+        output itself. Tiles are made equal and no larger than this; around 500 to 600 rows keep a tile's
+        products in a CPU's cache while its fixed costs stay small (`benchmarks/distances.py`).
     - `dtype`: working precision, `float32` (default) or `float64`. Coordinates are centred per frame and
         per window in the input's precision first, so float32 keeps absolute errors near 1e-7 m² wherever the
         clips are (see the module notes).
@@ -601,7 +602,7 @@ def point_cloud_candidates(
     exclude: int = 0,
     joint_weights: Float[Array, " joints"] | None = None,
     frame_weights: Float[Array, " window"] | None = None,
-    tile: int | tuple[int, int] = 512,
+    tile: int | tuple[int, int] = 600,
     dtype=jnp.float32,
     mesh: Mesh | None = None,
 ) -> Candidates:
