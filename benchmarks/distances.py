@@ -58,6 +58,7 @@ def run(frames: np.ndarray, window: int, label: str, *, pairs: int, repeats: int
     )
     rng = np.random.default_rng(0)
     sample = rng.integers(0, windows, size=(pairs, 2))
+
     def sample_loop():
         for i, j in sample:
             per_pair(frames, frames, i, j, window)
