@@ -362,7 +362,7 @@ def conic_from_points(
 
     Per point the residuals are F(x_j)/(‖∇F‖ ℓ) and N(x_j) × h_j, with x_j on the camera ray of the j-th
     image point and h_j the unit bisector of the directions from x_j to its scene point and to the camera
-    centre; the unknowns are the heights x3_j and (A, B, C). Levenberg–Marquardt from every start; the start
+    centre; the unknowns are the heights x3_j and (A, B, C). Dogleg from every start; the start
     that passes the checks with the least cost is kept. Differentiable with respect to the camera and the
     data (implicitly, through the solve).
 
@@ -379,7 +379,7 @@ def conic_from_points(
       purely local fit from `init`.
     - `pixels`: the unit of `image_points`.
     - `opening`: the fitted conic's sheet (see `Conic`) when `init` is `None`; `init.opening` otherwise.
-    - `rtol`, `atol`, `max_steps`: of the Levenberg–Marquardt solver.
+    - `rtol`, `atol`, `max_steps`: of the dogleg solver.
     - `max_condition`: a condition number above this gives `FitResult.rank_deficient`.
 
     **Returns:**

@@ -2,8 +2,9 @@
 
 A kernel's output rows are cut into equal contiguous blocks, one per device of a `jax.sharding.Mesh` (all of
 its axes together), and each device computes its block with the single-device kernel under `jax.shard_map`;
-what every block needs from the other operand is replicated. The result is one global `jax.Array` sharded by
-rows, so it works unchanged across hosts once `jax.distributed.initialize()` has been called.
+what every block needs from the other operand is replicated. The result is one global `jax.Array`, sharded by
+rows when the devices divide its row count (see `unblock_rows`), so it works unchanged across hosts once
+`jax.distributed.initialize()` has been called.
 """
 
 from collections.abc import Callable
