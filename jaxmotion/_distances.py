@@ -173,10 +173,10 @@ def _prepare(positions: Array, count: int, halo: int, k: int, w: _Weights, y0: A
     # body-scale terms, whatever the clip's distance from the origin.
     local = floor - centre[:, None, :]
     y = padded[..., 1] - y0
-    within = jnp.sum(local**2, axis=-1) @ v + y**2 @ v
+    within = (local[..., 0] ** 2 + local[..., 1] ** 2 + y**2) @ v
     mean = _window_sum(centre, k, u) / u_total
     drift = jnp.stack([centre[t : t + windows] - mean for t in range(k)], axis=1)  # (windows, k, 2)
-    spread = _window_sum(within, k, u) + v_total * jnp.einsum("t,wtd->w", u, drift**2)
+    spread = _window_sum(within, k, u) + v_total * ((drift[..., 0] ** 2 + drift[..., 1] ** 2) @ u)
     x, z = local[..., 0], local[..., 1]
     dx, dz = drift[..., 0], drift[..., 1]
     weight = (v_total * u)[None, :]

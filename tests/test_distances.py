@@ -234,18 +234,20 @@ def brute_candidates(d, per_row, threshold, minima, exclude):
 
 @pytest.mark.parametrize(
     ("minima", "exclude", "same", "tile"),
-    [("2d", 0, False, (9, 8)), ("row", 3, True, (9, 8)), ("2d", 0, True, 9)],
+    [("2d", 0, False, (9, 8)), ("row", 3, True, (9, 8)), ("2d", 1, True, 9)],
 )
 def test_candidates_are_the_dense_matrix_local_minima(clips, minima, exclude, same, tile):
     # A square tile on a clip against itself with "2d" minima takes the symmetric path (upper tiles only,
-    # each also offering its columns' candidates to the rows below).
+    # each also offering its columns' candidates to the rows below). A clip against itself excludes its
+    # diagonal: a valley of zeros whose local minima are decided by rounding at 1e-17, which differs
+    # between the dense matrix's tiles and the candidates' tiles.
     (a, _, _), (b, _, _) = clips
     b = a if same else b
     dense, alignment = jaxmotion.point_cloud_distance(
         a, b, window=K, dtype=jnp.float64, return_alignment=True
     )
     dense = np.asarray(dense)
-    threshold = float(np.quantile(dense, 0.3))
+    threshold = float(np.quantile(dense, 0.6))
     found = jaxmotion.point_cloud_candidates(
         a,
         None if same else b,
