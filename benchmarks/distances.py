@@ -50,7 +50,7 @@ def load_walks(data, clips) -> list[np.ndarray]:
     return positions
 
 
-def run(frames: np.ndarray, window: int, label: str, *, pairs: int, repeats: int) -> None:
+def run(frames: np.ndarray, window: int, label: str, *, pairs: int, repeats: int, loop_repeats: int) -> None:
     n, joints = frames.shape[0], frames.shape[1]
     windows = n - window + 1
     print(
@@ -63,8 +63,11 @@ def run(frames: np.ndarray, window: int, label: str, *, pairs: int, repeats: int
         for i, j in sample:
             per_pair(frames, frames, i, j, window)
 
-    # Best of three passes over the sample, like the kernels' best of several runs.
-    loop = best_time(sample_loop, repeats=3) / pairs * windows**2
+    # The loop's speed drifts by up to 1.7x between passes on a shared machine (slow passes come first, just
+    # after JAX work): its best pass after a warm-up one, like the kernels' best of several runs, is the
+    # conservative reference.
+    per_pair_seconds = best_time(sample_loop, repeats=loop_repeats) / pairs
+    loop = per_pair_seconds * windows**2
 
     flat = jnp.asarray(frames.reshape(n, 3 * joints))
     floor = jax.jit(lambda x: jnp.dot(x, x.T))
@@ -101,7 +104,15 @@ def run(frames: np.ndarray, window: int, label: str, *, pairs: int, repeats: int
     )
     print_table(rows, reference=rows[0][0])
     times = dict(rows)
-    print(f"kernel / floor: {times['point_cloud_distance'] / times[rows[1][0]]:.2f}x")
+    speedup, over_floor = (
+        loop / times["point_cloud_distance"],
+        times["point_cloud_distance"] / times[rows[1][0]],
+    )
+    print(f"per-pair loop: {per_pair_seconds * 1e6:.1f} µs a pair")
+    print(
+        f"point_cloud_distance: {speedup:.3g}x the per-pair loop (target 1e4: {'met' if speedup >= 1e4 else 'NOT met'}), "
+        f"{over_floor:.2f}x the floor (target <= 5: {'met' if over_floor <= 5 else 'NOT met'})"
+    )
     d = np.asarray(jaxmotion.point_cloud_distance(a, window=window))
     checks = [per_pair(frames, frames, i, j, window) for i, j in sample[:200]]
     error = np.max(np.abs(d[sample[:200, 0], sample[:200, 1]] - checks))
@@ -141,9 +152,10 @@ def main(argv=None) -> None:
     clips = CLIPS[:2] if args.quick else CLIPS
     walks = load_walks(args.data, clips)
     frames = np.concatenate(walks)
-    pairs, repeats = (300, 2) if args.quick else (2000, 10)
-    run(frames, 40, "120 fps", pairs=pairs, repeats=repeats)
-    run(np.concatenate([w[::4] for w in walks]), 10, "30 fps (every 4th frame)", pairs=pairs, repeats=repeats)
+    pairs, repeats, loop_repeats = (300, 2, 2) if args.quick else (1000, 10, 7)
+    settings = dict(pairs=pairs, repeats=repeats, loop_repeats=loop_repeats)
+    run(frames, 40, "120 fps", **settings)
+    run(np.concatenate([w[::4] for w in walks]), 10, "30 fps (every 4th frame)", **settings)
     if args.huge:
         huge(frames, 40, 100_000)
 
