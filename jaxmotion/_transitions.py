@@ -311,25 +311,44 @@ def transition_database(
         if frames[c] < window + 2:
             raise ValueError(f"transition_database: clip {c} has {frames[c]} frames, fewer than window + 2")
     clip, start, keep = window_layout(frames, window)
-    kept = np.flatnonzero(keep)
-    grid = np.ix_(kept, kept)
-    d, alignment = point_cloud_distance(
+    matrices = _database_matrices(
         jnp.concatenate([jnp.asarray(x) for x in positions]),
+        jnp.concatenate([jnp.asarray(x) for x in linear_momentum]),
+        jnp.concatenate([jnp.asarray(x) for x in angular_momentum]),
+        jnp.asarray(np.flatnonzero(keep)),
+        jnp.asarray(start + window // 2),
         window=window,
+        heading_invariant=heading_invariant,
         joint_weights=joint_weights,
-        return_alignment=True,
         dtype=dtype,
     )
-    p = jnp.concatenate([jnp.asarray(x) for x in linear_momentum])
-    ell = jnp.concatenate([jnp.asarray(x) for x in angular_momentum])
-    middle = window // 2
+    return TransitionDatabase(
+        **matrices,
+        clip=jnp.asarray(clip),
+        start=jnp.asarray(start),
+        clip_frames=frames,
+        window=window,
+    )
+
+
+@eqx.filter_jit
+def _database_matrices(positions, p, ell, kept, middles, *, window, heading_invariant, joint_weights, dtype):
+    """The kept windows' distance and alignment matrices. One compiled function: eager fancy indexing of
+    the N x N matrices costs 7x the same gathers compiled (0.15 s against 0.02 s each at 4207² on a CPU)."""
+    grid = (kept[:, None], kept[None, :])
+    d, alignment = point_cloud_distance(
+        positions, window=window, joint_weights=joint_weights, return_alignment=True, dtype=dtype
+    )
     if heading_invariant:
-        lin, ang = momentum_distance(p, p, ell, ell, alignment=alignment.theta, offset=middle, dtype=dtype)
+        # Momenta are compared at the middle frame of each window.
+        lin, ang = momentum_distance(
+            p, p, ell, ell, alignment=alignment.theta, offset=window // 2, dtype=dtype
+        )
         lin, ang = lin[grid], ang[grid]
     else:
         lin, ang = momentum_distance(p, p, ell, ell, dtype=dtype)
-        lin, ang = lin[np.ix_(start + middle, start + middle)], ang[np.ix_(start + middle, start + middle)]
-    return TransitionDatabase(
+        lin, ang = lin[middles[:, None], middles[None, :]], ang[middles[:, None], middles[None, :]]
+    return dict(
         # `point_cloud_distance` with unit total weight is a mean squared distance: its root is in metres.
         point_cloud=jnp.sqrt(jnp.maximum(d[grid], 0.0)),
         linear=lin,
@@ -337,10 +356,6 @@ def transition_database(
         theta=alignment.theta[grid],
         x0=alignment.x0[grid],
         z0=alignment.z0[grid],
-        clip=jnp.asarray(clip),
-        start=jnp.asarray(start),
-        clip_frames=frames,
-        window=window,
     )
 
 

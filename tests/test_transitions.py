@@ -147,3 +147,45 @@ def test_thresholds_metric_and_checks():
         jaxmotion.Thresholds(point_cloud=np.ones(3), linear=np.ones(2))
     with pytest.raises(Exception, match="positive"):
         jaxmotion.transition_mask(synthetic_database(), jaxmotion.Thresholds(point_cloud=-1.0))
+
+
+@pytest.mark.parametrize("heading_invariant", [True, False])
+def test_transition_database_against_per_pair_loop(cmu_dir, heading_invariant):
+    # The per-pair closed form of the distance tests, clip pair by clip pair: straddling windows dropped,
+    # momenta compared at each window's middle frame, B's rotated by the pair's θ for a heading-invariant one.
+    from test_distances import brute_force
+
+    k = 5
+    clips = []
+    for name, first in (("16_11", 0), ("16_21", 40)):
+        motion = jaxmotion.trim(jaxmotion.load(cmu_dir / f"{name}.amc"), first, first + 100)
+        positions, _ = jaxmotion.forward_kinematics(motion)
+        body = jaxmotion.momentum(motion, jaxmotion.body_model(motion.skeleton))
+        clips.append(tuple(np.asarray(x)[::4] for x in (positions, body.linear, body.angular)))
+    db = jaxmotion.transition_database(
+        *zip(*clips, strict=True), window=k, heading_invariant=heading_invariant, dtype=jnp.float64
+    )
+    windows = [c[0].shape[0] - k + 1 for c in clips]
+    offsets = np.cumsum([0, *windows])
+    frames = np.cumsum([0, *(c[0].shape[0] for c in clips)])
+    np.testing.assert_array_equal(db.clip, np.repeat(np.arange(len(clips)), windows))
+    np.testing.assert_array_equal(
+        db.start, np.concatenate([f + np.arange(w) for f, w in zip(frames[:-1], windows, strict=True)])
+    )
+    for a, (pa, la, ma) in enumerate(clips):
+        for b, (pb, lb, mb) in enumerate(clips):
+            d, theta, x0, z0 = brute_force(pa, pb, k)
+            block = np.s_[offsets[a] : offsets[a + 1], offsets[b] : offsets[b + 1]]
+            # Squared: the root turns rounding at a zero diagonal (1e-17 m²) into 1e-8 m.
+            np.testing.assert_allclose(db.point_cloud[block] ** 2, d, rtol=1e-10, atol=1e-14)
+            np.testing.assert_allclose(db.theta[block], theta, atol=1e-10)
+            np.testing.assert_allclose(db.x0[block], x0, atol=1e-10)
+            np.testing.assert_allclose(db.z0[block], z0, atol=1e-10)
+            for got, va, vb in ((db.linear, la, lb), (db.angular, ma, mb)):
+                ua, ub = va[k // 2 : k // 2 + windows[a]], vb[k // 2 : k // 2 + windows[b]]
+                t = theta if heading_invariant else np.zeros_like(theta)
+                c, s = np.cos(t), np.sin(t)
+                ux, uy, uz = ub[None, :, 0], ub[None, :, 1], ub[None, :, 2]
+                rotated = np.stack([c * ux + s * uz, np.broadcast_to(uy, t.shape), c * uz - s * ux], -1)
+                expected = np.linalg.norm(ua[:, None, :] - rotated, axis=-1)
+                np.testing.assert_allclose(got[block], expected, rtol=1e-10, atol=1e-12)
