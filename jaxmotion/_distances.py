@@ -237,13 +237,28 @@ def _combine(spread_a, spread_b, cos_term, sin_term, height):
     return jnp.maximum(spreads - 2 * height - 2 * safe_sqrt(cos_term**2 + sin_term**2), 0)
 
 
-def _tile(a: _Clip, b: _Clip, w: _Weights, k: int, dt, want_alignment: bool, want_inverse: bool = False):
+def _materialised(gate, fn, *args):
+    """`fn(*args)`, computed in a conditional's branch so that XLA writes its outputs out once: fused into each
+    of several consumers instead, it would recompute them (the box sums) in every one. `gate` must be true at
+    run time and unknown when compiling (e.g. a loop index `>= 0`)."""
+    shapes = jax.eval_shape(fn, *args)
+    blank = lambda *_: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+    return lax.cond(gate, fn, blank, *args)
+
+
+def _tile(
+    a: _Clip, b: _Clip, w: _Weights, k: int, dt, want_alignment: bool, want_inverse: bool = False, gate=None
+):
     """Distances (and optionally alignments) between every window of tile `a` and every window of tile `b`.
 
     `want_inverse` adds the translations of the inverse motions (A's windows carried onto B's), which a clip
-    compared with itself mirrors below the diagonal.
+    compared with itself mirrors below the diagonal. With `want_alignment`, `gate` is `_materialised`'s: the
+    cross terms feed up to six outputs (2x faster at 30 fps than fused into each).
     """
-    cos_term, sin_term, height, frame_a, frame_b = _cross_terms(a, b, w, k, dt)
+    cross = functools.partial(_cross_terms, w=w, k=k, dt=dt)
+    cos_term, sin_term, height, frame_a, frame_b = (
+        _materialised(gate, cross, a, b) if want_alignment else cross(a, b)
+    )
     d = _combine(a.spread, b.spread, cos_term, sin_term, height)
     if not want_alignment:
         return d, None
@@ -320,6 +335,7 @@ def _dense_rows(a: _Clip, b: _Clip, w: _Weights, *, k, rows, cols, dt, want_alig
             dt,
             want_alignment,
             inverse,
+            gate=pair[0] >= 0,
         )
         return write(out, tile, (pair[0], pair[1])), None
 
@@ -384,15 +400,12 @@ def _candidate_rows(
         )
         return d, cos_term[1:-1, 1:-1], sin_term[1:-1, 1:-1], frame_a, frame_b
 
-    shapes = jax.eval_shape(terms, jnp.zeros(2, jnp.int32))
-
     def scored(starts):
         """The tile's centre: distances where a kept local minimum, else inf; with what the picks need."""
-        # Computed in a branch so that the tile is materialised: fused into the neighbour comparisons below,
-        # XLA would recompute it once per neighbour.
-        blank = lambda _: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-        d, cos_term, sin_term, (local_a, origin_a), (local_b, origin_b) = lax.cond(
-            starts[0] >= 0, terms, blank, starts
+        # Materialised: fused into the neighbour comparisons below, XLA would recompute the tile once per
+        # neighbour.
+        d, cos_term, sin_term, (local_a, origin_a), (local_b, origin_b) = _materialised(
+            starts[0] >= 0, terms, starts
         )
         centre = d[1:-1, 1:-1]
         keep = centre < threshold

@@ -272,6 +272,34 @@ def test_candidates_are_the_dense_matrix_local_minima(clips, minima, exclude, sa
         assert np.allclose(found.alignment.z0[i, :count], alignment.z0[i, cols], atol=1e-10)
 
 
+def test_float32_atan2_matches_numpy_with_the_exact_gradient():
+    # The alignments' vectorised float32 atan2, over every octant, the axes and the octant boundaries, at
+    # magnitudes from 1e-20 to 1e20, against numpy's float64 atan2 of the same float32 inputs.
+    from jaxmotion._alignment import safe_atan2
+
+    rng = np.random.default_rng(0)
+    tiny = rng.choice([-1, 1], 2000) * 10.0 ** rng.uniform(-8, -3, 2000)
+    angles = np.concatenate(
+        [rng.uniform(-np.pi, np.pi, 20000), np.arange(-8, 9) * np.pi / 8, tiny, np.pi - tiny]
+    )
+    radii = 10.0 ** rng.uniform(-20, 20, angles.shape)
+    y, x = (radii * np.sin(angles)).astype(np.float32), (radii * np.cos(angles)).astype(np.float32)
+    got = jax.jit(safe_atan2)(jnp.asarray(y), jnp.asarray(x))
+    assert got.dtype == jnp.float32
+    expected = np.arctan2(y.astype(np.float64), x.astype(np.float64))
+    error = np.angle(np.exp(1j * (np.asarray(got, np.float64) - expected)))  # ±π are the same angle
+    assert np.max(np.abs(error)) < 4e-7
+    small = (np.abs(expected) < 1e-3) & (expected != 0)
+    assert np.max(np.abs(error[small] / expected[small])) < 3e-7
+    assert safe_atan2(jnp.float32(0), jnp.float32(0)) == 0
+
+    grad = jax.vmap(jax.grad(safe_atan2, argnums=(0, 1)))(jnp.asarray(y), jnp.asarray(x))
+    radius2 = x.astype(np.float64) ** 2 + y.astype(np.float64) ** 2
+    np.testing.assert_allclose(grad[0], x / radius2, rtol=1e-5)
+    np.testing.assert_allclose(grad[1], -y / radius2, rtol=1e-5)
+    assert jax.grad(safe_atan2, argnums=(0, 1))(jnp.float32(0), jnp.float32(0)) == (0, 0)
+
+
 def test_momentum_distance_raw_and_heading_invariant(clips):
     (a, pa, la), (b, pb, lb) = clips
     lin, ang = jaxmotion.momentum_distance(pa, pb, la, lb, dtype=jnp.float64)
