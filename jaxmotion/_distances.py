@@ -312,11 +312,12 @@ def _dense_rows(a: _Clip, b: _Clip, w: _Weights, *, k, rows, cols, dt, want_alig
     """Every row of a device's block against every column of B, tile by tile, written in place.
 
     `symmetric` (A against itself, one block, square tiles): only the tiles on and above the diagonal are
-    computed, and each one above it is then copied, transposed, below: `D[j, i] = D[i, j]`, and the motion
-    of the pair `(j, i)` is the inverse of that of `(i, j)`, whose translation the tile computes alongside
-    (without trigonometry). The copies are a second loop over the finished matrices: transposed inside the
-    first, XLA fuses the tile's whole computation into the strided write, which is slower than computing
-    every tile.
+    computed, and each is also written transposed below: `D[j, i] = D[i, j]`, and the motion of the pair
+    `(j, i)` is the inverse of that of `(i, j)`, whose translation the tile computes alongside (without
+    trigonometry). A diagonal tile's transpose overwrites it with the same distances and motions. The tile is
+    materialised first: fused into the strided transposed write, XLA would compute it there element by
+    element, slower than computing every tile; copied while it is in cache, it is faster (by 5-10 % at 30
+    fps, and 20 % with alignments) than a second pass over the finished matrix.
     """
     n, m = a.spread.shape[0], b.spread.shape[0]
     row_starts, col_starts = _tile_starts(n, rows), _tile_starts(m, cols)
@@ -326,35 +327,22 @@ def _dense_rows(a: _Clip, b: _Clip, w: _Weights, *, k, rows, cols, dt, want_alig
     def write(out, tile, at):
         return jax.tree.map(lambda o, t: lax.dynamic_update_slice(o, t, at), out, tile)
 
-    def step(out, pair):
-        tile = _tile(
-            _slice_clip(a, pair[0], rows, k),
-            _slice_clip(b, pair[1], cols, k),
-            w,
-            k,
-            dt,
-            want_alignment,
-            inverse,
-            gate=pair[0] >= 0,
-        )
-        return write(out, tile, (pair[0], pair[1])), None
+    def compute(pair):
+        a_tile, b_tile = _slice_clip(a, pair[0], rows, k), _slice_clip(b, pair[1], cols, k)
+        return _tile(a_tile, b_tile, w, k, dt, want_alignment, inverse, gate=pair[0] >= 0)
 
-    def mirror(out, pair):
-        # Tiles overlap only at the end, where the block read here is the one this step writes over.
-        block = jax.tree.map(lambda o: lax.dynamic_slice(o, (pair[0], pair[1]), (rows, cols)).T, out)
-        d, alignment = block[:2]
+    def step(out, pair):
+        if not symmetric:
+            return write(out, compute(pair), (pair[0], pair[1])), None
+        d, alignment, *inverse_shift = _materialised(pair[0] >= 0, compute, pair)
+        out = write(out, (d, alignment), (pair[0], pair[1]))
         if inverse:
-            alignment = Alignment(-alignment.theta, *block[2])
-        return write(out[:2], (d, alignment), (pair[1], pair[0])) + out[2:], None
+            alignment = Alignment(-alignment.theta, *inverse_shift[0])
+        return write(out, jax.tree.map(lambda t: t.T, (d, alignment)), (pair[1], pair[0])), None
 
     zeros = jnp.zeros((n, m), dt)
     out = (zeros, Alignment(zeros, zeros, zeros)) if want_alignment else (zeros, None)
-    if inverse:
-        out = out + ((zeros, zeros),)
-    out, _ = lax.scan(step, out, jnp.asarray(pairs, dtype=jnp.int32))
-    if symmetric and rows < n:
-        out, _ = lax.scan(mirror, out, jnp.asarray([(r, c) for r, c in pairs if c > r], dtype=jnp.int32))
-    return out[:2]
+    return lax.scan(step, out, jnp.asarray(pairs, dtype=jnp.int32))[0]
 
 
 def _candidate_rows(
