@@ -227,13 +227,7 @@ def _cross_terms(a: _Clip, b: _Clip, w: _Weights, k: int, dt):
 
 def _combine(spread_a, spread_b, cos_term, sin_term, height):
     """`D = S_A + S_B − 2 c − 2 sqrt(a² + b²)`, clipped at zero (rounding can leave it slightly negative)."""
-    ones_a, ones_b = jnp.ones_like(spread_a), jnp.ones_like(spread_b)
-    spreads = lax.dot_general(
-        jnp.stack([spread_a, ones_a], 1),
-        jnp.stack([ones_b, spread_b], 1),
-        (((1,), (1,)), ((), ())),
-        precision=_PRECISION,
-    )
+    spreads = spread_a[:, None] + spread_b[None, :]
     return jnp.maximum(spreads - 2 * height - 2 * safe_sqrt(cos_term**2 + sin_term**2), 0)
 
 
