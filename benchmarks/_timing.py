@@ -6,14 +6,17 @@ from collections.abc import Callable
 import jax
 
 
-def best_time(fn: Callable[[], object], *, repeats: int = 5) -> float:
-    """Best wall time of `fn()` over `repeats` runs, after one warm-up run (compilation), in seconds."""
+def best_time(fn: Callable[[], object], *, repeats: int = 5, min_seconds: float = 0.0) -> float:
+    """Best wall time of `fn()` after one warm-up run (compilation), in seconds: over `repeats` runs, and more
+    until the runs have taken `min_seconds` (so that a millisecond kernel and a slow reference are both taken
+    at their best over a comparable span of a shared machine's drifting speed)."""
     jax.block_until_ready(fn())
-    best = float("inf")
-    for _ in range(repeats):
+    best, spent, runs = float("inf"), 0.0, 0
+    while runs < repeats or spent < min_seconds:
         start = time.perf_counter()
         jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - start)
+        seconds = time.perf_counter() - start
+        best, spent, runs = min(best, seconds), spent + seconds, runs + 1
     return best
 
 

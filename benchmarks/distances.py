@@ -50,7 +50,9 @@ def load_walks(data, clips) -> list[np.ndarray]:
     return positions
 
 
-def run(frames: np.ndarray, window: int, label: str, *, pairs: int, repeats: int, loop_repeats: int) -> None:
+def run(
+    frames: np.ndarray, window: int, label: str, *, pairs: int, repeats: int, loop_repeats: int, span: float
+) -> None:
     n, joints = frames.shape[0], frames.shape[1]
     windows = n - window + 1
     print(
@@ -63,10 +65,9 @@ def run(frames: np.ndarray, window: int, label: str, *, pairs: int, repeats: int
         for i, j in sample:
             per_pair(frames, frames, i, j, window)
 
-    # The loop's speed drifts by up to 1.7x between passes on a shared machine (slow passes come first, just
-    # after JAX work): its best pass after a warm-up one, like the kernels' best of several runs, is the
-    # conservative reference.
-    per_pair_seconds = best_time(sample_loop, repeats=loop_repeats) / pairs
+    # On a shared machine speed drifts by up to 1.7x over seconds: the loop and the kernels are each taken at
+    # their best over at least `span` seconds of runs, after a warm-up run.
+    per_pair_seconds = best_time(sample_loop, repeats=loop_repeats, min_seconds=span) / pairs
     loop = per_pair_seconds * windows**2
 
     flat = jnp.asarray(frames.reshape(n, 3 * joints))
@@ -74,22 +75,27 @@ def run(frames: np.ndarray, window: int, label: str, *, pairs: int, repeats: int
     a = jnp.asarray(frames)
     rows = [
         (f"numpy per-pair loop ({pairs} pairs, extrapolated)", loop),
-        ("jnp.dot floor (N x 3J)(3J x N)", best_time(lambda: floor(flat), repeats=repeats)),
+        ("jnp.dot floor (N x 3J)(3J x N)", best_time(lambda: floor(flat), repeats=repeats, min_seconds=span)),
         (
             "point_cloud_distance",
-            best_time(lambda: jaxmotion.point_cloud_distance(a, window=window), repeats=repeats),
+            best_time(
+                lambda: jaxmotion.point_cloud_distance(a, window=window), repeats=repeats, min_seconds=span
+            ),
         ),
         (
             "point_cloud_distance + alignment",
             best_time(
                 lambda: jaxmotion.point_cloud_distance(a, window=window, return_alignment=True),
                 repeats=repeats,
+                min_seconds=span,
             ),
         ),
         (
             "point_cloud_candidates (8 per row)",
             best_time(
-                lambda: jaxmotion.point_cloud_candidates(a, window=window, exclude=window), repeats=repeats
+                lambda: jaxmotion.point_cloud_candidates(a, window=window, exclude=window),
+                repeats=repeats,
+                min_seconds=span,
             ),
         ),
     ]
@@ -98,7 +104,9 @@ def run(frames: np.ndarray, window: int, label: str, *, pairs: int, repeats: int
         (
             "momentum_distance (raw, N x N)",
             best_time(
-                lambda: jaxmotion.momentum_distance(momenta, momenta, momenta, momenta), repeats=repeats
+                lambda: jaxmotion.momentum_distance(momenta, momenta, momenta, momenta),
+                repeats=repeats,
+                min_seconds=span,
             ),
         )
     )
@@ -152,8 +160,8 @@ def main(argv=None) -> None:
     clips = CLIPS[:2] if args.quick else CLIPS
     walks = load_walks(args.data, clips)
     frames = np.concatenate(walks)
-    pairs, repeats, loop_repeats = (300, 2, 2) if args.quick else (1000, 10, 7)
-    settings = dict(pairs=pairs, repeats=repeats, loop_repeats=loop_repeats)
+    pairs, repeats, loop_repeats, span = (300, 2, 2, 0.0) if args.quick else (1000, 10, 7, 0.5)
+    settings = dict(pairs=pairs, repeats=repeats, loop_repeats=loop_repeats, span=span)
     run(frames, 40, "120 fps", **settings)
     run(np.concatenate([w[::4] for w in walks]), 10, "30 fps (every 4th frame)", **settings)
     if args.huge:
