@@ -29,8 +29,10 @@ and each window's centroid path) is formed once per clip, so a tile is three mat
 and one elementwise pass. A clip compared with itself computes only the tiles on and above the diagonal
 (`D` is symmetric, and the motion of `(j, i)` the inverse of that of `(i, j)`): `point_cloud_distance`
 copies them transposed below, `point_cloud_candidates` (with "2d" minima) lets each tile offer its columns'
-candidates to the rows below. On the 2-core CPU the dense kernel runs at about 2 to 3 times one `jnp.dot` of
-the frames' coordinates with themselves (`benchmarks/distances.py`).
+candidates to the rows below. On the 2-core CPU the dense kernel runs at about 2 to 4 times one `jnp.dot` of
+the frames' coordinates with themselves (`benchmarks/distances.py`). XLA fuses elementwise producers into
+every consumer, so what feeds several outputs (a tile that is also written transposed, the cross terms of the
+six alignment outputs) is materialised once through a conditional (`_materialised`).
 """
 
 import functools
