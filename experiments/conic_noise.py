@@ -475,10 +475,10 @@ def main(argv=None):
     }
     write_json(args.out / "summary.json", summary)
     for e in efficiency:
-        print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in e.items()})
+        print({k: (round(float(v), 4) if isinstance(v, float) else v) for k, v in e.items()})
     print("goal configurations (curves, points per curve):", best)
     for v in verification:
-        print({k: (round(val, 4) if isinstance(val, float) else val) for k, val in v.items()})
+        print({k: (round(float(val), 4) if isinstance(val, float) else val) for k, val in v.items()})
     print(f"{time.perf_counter() - started:.1f} s")
     return summary
 
