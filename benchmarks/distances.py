@@ -10,6 +10,7 @@ repeated) in bounded memory and reports the peak resident memory; it takes minut
 """
 
 import argparse
+import functools
 import resource
 import time
 
@@ -68,48 +69,28 @@ def run(
     # On a shared machine speed drifts by up to 1.7x over seconds: the loop and the kernels are each taken at
     # their best over at least `span` seconds of runs, after a warm-up run.
     per_pair_seconds = best_time(sample_loop, repeats=loop_repeats, min_seconds=span) / pairs
+    timed = functools.partial(best_time, repeats=repeats, min_seconds=span)
     loop = per_pair_seconds * windows**2
 
     flat = jnp.asarray(frames.reshape(n, 3 * joints))
     floor = jax.jit(lambda x: jnp.dot(x, x.T))
     a = jnp.asarray(frames)
-    rows = [
-        (f"numpy per-pair loop ({pairs} pairs, extrapolated)", loop),
-        ("jnp.dot floor (N x 3J)(3J x N)", best_time(lambda: floor(flat), repeats=repeats, min_seconds=span)),
-        (
-            "point_cloud_distance",
-            best_time(
-                lambda: jaxmotion.point_cloud_distance(a, window=window), repeats=repeats, min_seconds=span
-            ),
-        ),
-        (
-            "point_cloud_distance + alignment",
-            best_time(
-                lambda: jaxmotion.point_cloud_distance(a, window=window, return_alignment=True),
-                repeats=repeats,
-                min_seconds=span,
-            ),
-        ),
-        (
-            "point_cloud_candidates (8 per row)",
-            best_time(
-                lambda: jaxmotion.point_cloud_candidates(a, window=window, exclude=window),
-                repeats=repeats,
-                min_seconds=span,
-            ),
-        ),
-    ]
     momenta = jnp.asarray(rng.normal(size=(n, 3)), jnp.float32)
-    rows.append(
-        (
-            "momentum_distance (raw, N x N)",
-            best_time(
-                lambda: jaxmotion.momentum_distance(momenta, momenta, momenta, momenta),
-                repeats=repeats,
-                min_seconds=span,
-            ),
-        )
-    )
+    kernels = {
+        "jnp.dot floor (N x 3J)(3J x N)": lambda: floor(flat),
+        "point_cloud_distance": lambda: jaxmotion.point_cloud_distance(a, window=window),
+        "point_cloud_distance + alignment": lambda: jaxmotion.point_cloud_distance(
+            a, window=window, return_alignment=True
+        ),
+        "point_cloud_candidates (8 per row)": lambda: jaxmotion.point_cloud_candidates(
+            a, window=window, exclude=window
+        ),
+        "momentum_distance (raw, N x N)": lambda: jaxmotion.momentum_distance(
+            momenta, momenta, momenta, momenta
+        ),
+    }
+    rows = [(f"numpy per-pair loop ({pairs} pairs, extrapolated)", loop)]
+    rows += [(name, timed(fn)) for name, fn in kernels.items()]
     print_table(rows, reference=rows[0][0])
     times = dict(rows)
     speedup, over_floor = (
@@ -117,9 +98,11 @@ def run(
         times["point_cloud_distance"] / times[rows[1][0]],
     )
     print(f"per-pair loop: {per_pair_seconds * 1e6:.1f} µs a pair")
+    # The targets are set for the ten walks; --quick's two clips are too small for them.
+    verdict = lambda met: (" met" if met else " NOT met") if span else " not judged with --quick"
     print(
-        f"point_cloud_distance: {speedup:.3g}x the per-pair loop (target 1e4: {'met' if speedup >= 1e4 else 'NOT met'}), "
-        f"{over_floor:.2f}x the floor (target <= 5: {'met' if over_floor <= 5 else 'NOT met'})"
+        f"point_cloud_distance: {speedup:.3g}x the per-pair loop (target 1e4:{verdict(speedup >= 1e4)}), "
+        f"{over_floor:.2f}x the floor (target <= 5:{verdict(over_floor <= 5)})"
     )
     d = np.asarray(jaxmotion.point_cloud_distance(a, window=window))
     checks = [per_pair(frames, frames, i, j, window) for i, j in sample[:200]]

@@ -90,12 +90,16 @@ def _outcome(estimate, mirror, radii):
     )
 
 
+def _subset_fit(camera, mirror, scene, noisy):
+    """The least squares from `STARTS` starts on `SUBSET` of the points spread along the scene (all if fewer)."""
+    sub = np.linspace(0, scene.shape[0] - 1, min(SUBSET, scene.shape[0])).round().astype(int)
+    return jm.conic_from_points(camera, noisy[sub], scene[sub], opening=mirror.opening, starts=STARTS)
+
+
 def _least_squares(camera, mirror, scene, noisy):
-    n = scene.shape[0]
-    if n <= SUBSET:
-        return jm.conic_from_points(camera, noisy, scene, opening=mirror.opening, starts=STARTS)
-    sub = np.linspace(0, n - 1, SUBSET).round().astype(int)
-    first = jm.conic_from_points(camera, noisy[sub], scene[sub], opening=mirror.opening, starts=STARTS)
+    first = _subset_fit(camera, mirror, scene, noisy)
+    if scene.shape[0] <= SUBSET:
+        return first
     return jm.conic_from_points(camera, noisy, scene, init=first.conic, starts=0, max_steps=REFINE_STEPS)
 
 
@@ -264,6 +268,16 @@ def _noise_study(layouts, noise, trials, large_trials, seed):
     return rows
 
 
+def _beside_bound(bound_sd, measured):
+    """Per parameter A, B, C: the bound's relative sd (%), the measured one (`measured["sd_A_pct"]` ...) and
+    their ratio."""
+    entry = {}
+    for p, b in zip("ABC", bound_sd, strict=True):
+        entry.update({f"bound_sd_{p}_pct": b, f"sd_{p}_pct": measured[f"sd_{p}_pct"]})
+        entry[f"ratio_{p}"] = measured[f"sd_{p}_pct"] / b
+    return entry
+
+
 def _efficiency(rows):
     """Measured spread beside the bound, one curve of 200 points at 0.5 px, per rig and method."""
     table = []
@@ -281,11 +295,7 @@ def _efficiency(rows):
                     GOAL_SIGMA,
                 ) or r["method"] == "three_point":
                     continue
-                entry = {**label, "method": r["method"], "trials": r["trials"]}
-                for p, b in zip("ABC", bound_sd, strict=True):
-                    entry[f"bound_sd_{p}_pct"] = b
-                    entry[f"sd_{p}_pct"] = r[f"sd_{p}_pct"]
-                    entry[f"ratio_{p}"] = r[f"sd_{p}_pct"] / b
+                entry = {**label, "method": r["method"], "trials": r["trials"], **_beside_bound(bound_sd, r)}
                 # the sampling error of a standard deviation from N trials is about 1/√(2(N − 1))
                 entry["ratio_95pct_halfwidth"] = 1.96 / np.sqrt(2 * max(r["trials"] - 1, 1))
                 entry["bound_height_sd_um"] = bound_height
@@ -357,8 +367,7 @@ def _sweep(curve_counts, max_points):
 
 def _verify_one(camera, mirror, scene, clean, radii, noise, sigma):
     noisy = clean + sigma * noise
-    sub = np.linspace(0, scene.shape[0] - 1, SUBSET).round().astype(int)
-    first = jm.conic_from_points(camera, noisy[sub], scene[sub], opening=mirror.opening, starts=STARTS)
+    first = _subset_fit(camera, mirror, scene, noisy)
     return _outcome(jm.calibrate_conic(camera, noisy, scene, init=first.conic), mirror, radii)
 
 
@@ -395,10 +404,7 @@ def _verification(goal, layout, rows, trials, seed):
             bound_sd, bound_height = _bound(camera, mirror, scene, GOAL_SIGMA)
             entry = {**label, "goal": goal, "curves": layout[0], "points": layout[0] * layout[1]}
             entry["trials"] = trials
-            for p, b in zip("ABC", bound_sd, strict=True):
-                entry[f"bound_sd_{p}_pct"] = b
-                entry[f"sd_{p}_pct"] = summary[f"sd_{p}_pct"]
-                entry[f"ratio_{p}"] = summary[f"sd_{p}_pct"] / b
+            entry.update(_beside_bound(bound_sd, summary))
             entry["bound_height_sd_um"] = bound_height
             entry["height_sd_um"] = summary["height_sd_um"]
             entry["ratio_height"] = summary["height_sd_um"] / bound_height

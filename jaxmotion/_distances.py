@@ -97,7 +97,6 @@ _WINDOW_FIELDS = ("drift", "drift_rotated", "mean", "spread", "valid")
 class _Weights(NamedTuple):
     joints: Array  # (J,) v
     frames: Array | None  # (k,) u, or None for uniform 1/k
-    total: Array  # W = Σ u Σ v
 
 
 def _working_dtype(dtype) -> jnp.dtype:
@@ -484,8 +483,7 @@ def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense:
     u = None if frame_weights is None else jnp.asarray(frame_weights)
     if u is not None and u.shape != (k,):
         raise ValueError(f"frame_weights must have shape (window,) = ({k},), got {u.shape}")
-    total = jnp.sum(v) * (1.0 if u is None else jnp.sum(u))
-    w = _Weights(v, u, total)
+    w = _Weights(v, u)
     y0 = lax.stop_gradient(
         (jnp.sum(a[..., 1] @ v) + jnp.sum(b[..., 1] @ v)) / ((a.shape[0] + b.shape[0]) * jnp.sum(v))
     )

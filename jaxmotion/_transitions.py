@@ -339,15 +339,17 @@ def _database_matrices(positions, p, ell, kept, middles, *, window, heading_inva
     d, alignment = point_cloud_distance(
         positions, window=window, joint_weights=joint_weights, return_alignment=True, dtype=dtype
     )
+    # Momenta are compared at the middle frame of each window: aligned, their matrices are indexed by window
+    # start (like `d`), raw by frame.
     if heading_invariant:
-        # Momenta are compared at the middle frame of each window.
         lin, ang = momentum_distance(
             p, p, ell, ell, alignment=alignment.theta, offset=window // 2, dtype=dtype
         )
-        lin, ang = lin[grid], ang[grid]
+        rows = kept
     else:
         lin, ang = momentum_distance(p, p, ell, ell, dtype=dtype)
-        lin, ang = lin[middles[:, None], middles[None, :]], ang[middles[:, None], middles[None, :]]
+        rows = middles
+    lin, ang = lin[rows[:, None], rows[None, :]], ang[rows[:, None], rows[None, :]]
     return dict(
         # `point_cloud_distance` with unit total weight is a mean squared distance: its root is in metres.
         point_cloud=jnp.sqrt(jnp.maximum(d[grid], 0.0)),
