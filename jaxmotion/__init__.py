@@ -69,11 +69,16 @@ from ._kinematics import rotation_exp as rotation_exp
 from ._kinematics import rotation_log as rotation_log
 from ._kinematics import slerp as slerp
 from ._kinematics import trim as trim
+from ._library import Library as Library
+from ._library import leg_length as leg_length
+from ._library import load_library as load_library
 from ._momentum import Momentum as Momentum
 from ._momentum import momentum as momentum
 from ._motion import Motion as Motion
 from ._motion import Skeleton as Skeleton
 from ._motion import load as load
+from ._sparse_transitions import TransitionSet as TransitionSet
+from ._sparse_transitions import sparse_transitions as sparse_transitions
 from ._synthesis import Synthesis as Synthesis
 from ._synthesis import Walk as Walk
 from ._synthesis import blend_frames as blend_frames
