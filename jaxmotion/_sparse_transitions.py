@@ -144,7 +144,7 @@ class _Extra(eqx.Module):
 
 
 def _halo_tile(
-    ta: _Clip, tb: _Clip, ea: _Extra, eb: _Extra, w: _Weights, *, k, dt, use, heading_invariant, symmetric
+    ta: _Clip, tb: _Clip, ea: _Extra, eb: _Extra, w: _Weights, *, k, dt, heading_invariant, symmetric
 ):
     """One tile with its halo: everything the minima and the picks need, computed once."""
     cos_term, sin_term, height, frame_a, frame_b = _cross_terms(ta, tb, w, k, dt)
@@ -153,29 +153,31 @@ def _halo_tile(
     out = dict(
         point_cloud=d, cos_term=cos_term, sin_term=sin_term, theta=theta, frame_a=frame_a, frame_b=frame_b
     )
-    if use[1] or use[2]:
-        rotation = theta if heading_invariant else None
-        out["linear"], out["angular"] = _momentum_rows(
-            ea.linear, ea.angular, rotation, eb.linear, eb.angular, dt=dt
+    # Momenta are computed whatever the metric: the thresholds stay run-time values, so that one compilation
+    # serves every metric and configuration.
+    rotation = theta if heading_invariant else None
+    out["linear"], out["angular"] = _momentum_rows(
+        ea.linear, ea.angular, rotation, eb.linear, eb.angular, dt=dt
+    )
+    if symmetric and heading_invariant:
+        # The transposed view (B's windows leaving, A's arriving, the inverse motion −θ), computed directly as
+        # the dense path's mirrored matrices are.
+        out["linear_t"], out["angular_t"] = _momentum_rows(
+            eb.linear, eb.angular, -theta.T, ea.linear, ea.angular, dt=dt
         )
-        if symmetric and heading_invariant:
-            # The transposed view (B's windows leaving, A's arriving, the inverse motion −θ), computed directly
-            # as the dense path's mirrored matrices are.
-            out["linear_t"], out["angular_t"] = _momentum_rows(
-                eb.linear, eb.angular, -theta.T, ea.linear, ea.angular, dt=dt
-            )
-        elif symmetric:
-            # Raw distances are symmetric, bit for bit.
-            out["linear_t"], out["angular_t"] = out["linear"].T, out["angular"].T
+    elif symmetric:
+        # Raw distances are symmetric, bit for bit.
+        out["linear_t"], out["angular_t"] = out["linear"].T, out["angular"].T
     return out
 
 
-def _score(d, lin, ang, tau, use, dt):
-    """`normalised_distance` of one tile: `max_k d_k / τ_k` over the used distances, in their precision."""
+def _score(d, lin, ang, tau, dt):
+    """`normalised_distance` of one tile: `max_k d_k / τ_k`, an infinite `τ_k` contributing 0, in the
+    distances' precision."""
     s = jnp.zeros(d.shape, dt)
-    for used, x, t in zip(use, (d, lin, ang), tau, strict=True):
-        if used:
-            s = jnp.maximum(s, x / t.astype(dt))
+    for x, t in zip((d, lin, ang), tau, strict=True):
+        t = t.astype(dt)
+        s = jnp.maximum(s, jnp.where(jnp.isinf(t), 0.0, x / jnp.where(jnp.isinf(t), 1.0, t)))
     return s
 
 
@@ -231,19 +233,7 @@ def _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile)
         ((lq[:, 0], lq[:, 1]), origin_q.astype(cos.dtype)),
     )
     picked.update(x0=x0, z0=z0)
-    return (jnp.sum(row_counts, dtype=jnp.int32), jnp.max(row_counts)), r, c, i[r], j[c], picked
-
-
-def _pair_momenta(ea, eb, r, c, theta, dt):
-    """Both momentum distances of picked pairs alone, by the tile's formula (`_momentum_rows`, one by one)."""
-    one = lambda pa, la, t, pb, lb: _momentum_rows(
-        pa[None], la[None], None if t is None else t[None, None], pb[None], lb[None], dt=dt
-    )
-    rows = lambda e, x: e[1:-1][x]
-    lin, ang = jax.vmap(one)(
-        rows(ea.linear, r), rows(ea.angular, r), theta, rows(eb.linear, c), rows(eb.angular, c)
-    )
-    return lin.reshape(-1), ang.reshape(-1)
+    return (jnp.sum(row_counts, dtype=jnp.int32), jnp.max(row_counts)), i[r], j[c], picked
 
 
 def _sparse_rows(
@@ -259,7 +249,6 @@ def _sparse_rows(
     rows,
     cols,
     dt,
-    use,
     heading_invariant,
     symmetric,
     capacity,
@@ -274,7 +263,7 @@ def _sparse_rows(
     row_tiles = (a.spread.shape[0] - 2) // rows
     col_tiles = (b.spread.shape[0] - 2) // cols
     halo = functools.partial(
-        _halo_tile, w=w, k=k, dt=dt, use=use, heading_invariant=heading_invariant, symmetric=symmetric
+        _halo_tile, w=w, k=k, dt=dt, heading_invariant=heading_invariant, symmetric=symmetric
     )
 
     def slice_extra(e, start, n):
@@ -292,29 +281,19 @@ def _sparse_rows(
             xa, xb = xb, xa
             r0, c0 = c0, r0
             d = t["point_cloud"].T
-            lin, ang = t.get("linear_t"), t.get("angular_t")
+            lin, ang = t["linear_t"], t["angular_t"]
             theta, cos_term, sin_term = -t["theta"].T, t["cos_term"].T, -t["sin_term"].T
             at_p, at_q = t["frame_b"], t["frame_a"]
         else:
-            d, lin, ang = t["point_cloud"], t.get("linear"), t.get("angular")
+            d, lin, ang = t["point_cloud"], t["linear"], t["angular"]
             theta, cos_term, sin_term = t["theta"], t["cos_term"], t["sin_term"]
             at_p, at_q = t["frame_a"], t["frame_b"]
         n, m = d.shape[0] - 2, d.shape[1] - 2
-        s = _score(d, lin, ang, tau, use, dt)
+        s = _score(d, lin, ang, tau, dt)
         allowed, i, j = _allowed(xa, xb, r0, c0, n, m, k)
         keep = _minima(s, xa.clip, xb.clip, n, m) & (s[1:-1, 1:-1] <= 1) & allowed
-        fields = dict(point_cloud=d, score=s, theta=theta)
-        if lin is not None:
-            fields.update(linear=lin, angular=ang)
-        counts, r, c, i, j, picked = _pick(
-            keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile
-        )
-        if lin is None:
-            # Not a selection criterion: computed for the transitions alone.
-            picked["linear"], picked["angular"] = _pair_momenta(
-                xa, xb, r, c, picked["theta"] if heading_invariant else None, dt
-            )
-        return counts, i, j, picked
+        fields = dict(point_cloud=d, linear=lin, angular=ang, score=s, theta=theta)
+        return _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile)
 
     def append(carry, found, keep=True):
         buffer, count, most = carry
@@ -334,11 +313,12 @@ def _sparse_rows(
             pair[0] >= 0, tile, lambda p: jax.tree.map(jnp.zeros_like, jax.eval_shape(tile, p)), pair
         )
         r0, c0 = first_row + pair[0] * rows, pair[1] * cols
-        carry = append(carry, view(t, xa, xb, r0, c0, False))
-        if symmetric:
-            # The transposed view of a diagonal tile repeats entries the tile already has: none is kept.
-            carry = append(carry, view(t, xa, xb, r0, c0, True), pair[0] != pair[1])
-        return carry, None
+        if not symmetric:
+            return append(carry, view(t, xa, xb, r0, c0, False)), None
+        # A diagonal tile gives its entries once, from the transposed view: the dense kernel writes a diagonal
+        # tile's transpose over it, so its values (to the last bit) are those of the transposed tile.
+        carry = append(carry, view(t, xa, xb, r0, c0, False), pair[0] != pair[1])
+        return append(carry, view(t, xa, xb, r0, c0, True)), None
 
     if symmetric:
         pairs = [(r, c) for r in range(row_tiles) for c in range(r, col_tiles)]
@@ -365,7 +345,6 @@ def _buffers(
     dtype,
     tile,
     mesh,
-    use,
     heading_invariant,
     capacity,
     per_tile,
@@ -381,7 +360,6 @@ def _buffers(
         rows=s["rows"],
         cols=s["cols"],
         dt=s["dt"],
-        use=use,
         heading_invariant=heading_invariant,
         symmetric=s["symmetric"],
         capacity=capacity,
@@ -461,8 +439,7 @@ def sparse_transitions(
         raise ValueError("sparse_transitions: `thresholds` must be scalar (one configuration)")
     if np.any(np.isnan(tau)) or np.any(tau <= 0):
         raise ValueError(f"sparse_transitions: thresholds must be positive, got {tau.tolist()}")
-    use = tuple(bool(u) for u in np.isfinite(tau))
-    if not any(use):
+    if not np.isfinite(tau).any():
         raise ValueError("sparse_transitions: no finite threshold, so no metric is selected")
     k = window
     x = np.concatenate([np.asarray(c) for c in positions])
@@ -478,7 +455,8 @@ def sparse_transitions(
     capacity = -(-8 * windows // devices) if capacity is None else capacity
     if not isinstance(capacity, int) or capacity < 1:
         raise ValueError(f"sparse_transitions: `capacity` must be a positive int, got {capacity!r}")
-    per_tile, per_row = min(1024, rows * cols), min(8, cols)
+    per_row = min(8, cols)
+    per_tile = min(1024, rows * per_row)
     run = functools.partial(
         _buffers,
         jnp.asarray(x),
@@ -490,7 +468,6 @@ def sparse_transitions(
         dtype=dtype,
         tile=tile,
         mesh=mesh,
-        use=use,
         heading_invariant=heading_invariant,
     )
     while True:
