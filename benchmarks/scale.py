@@ -1,0 +1,158 @@
+"""The whole motion-graph job at library scale: 10⁴ to 10⁶ frames, hybrid metric, 30 fps, window 10.
+
+`python -m benchmarks.scale [--sizes 10000 30000 100000] [--data DIR]`. A library of N frames is built from the
+shared Bandai walks (loaded with `load_library`), copied until N frames and made distinct: a random heading
+and floor offset per copy, a mild time warp (played 0.9 to 1.1 times as fast, resampled), and a small
+joint-angle noise (a fixed random rotation of about 1° per joint and copy). The job, timed end to end in a
+fresh process per size (so that peak resident memory is that size's): forward kinematics and momentum of the
+library, the sparse transition set (`sparse_transitions`: distances, alignments, local minima, thresholds),
+the motion graph, its pruning to the largest strongly connected component, its density and average
+transition distance. Compilation is part of the time (a fresh process; see the persistent compilation cache).
+One line per size:
+
+    scale: frames=100000 transitions=... seconds=... peak_rss_mib=...
+
+and then the growth exponents of time and memory between consecutive sizes (`log(t2/t1) / log(N2/N1)`).
+"""
+
+import argparse
+import json
+import math
+import resource
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+THRESHOLDS = dict(point_cloud=0.05, linear=30.0, angular=3.0)  # the README's hybrid configuration
+RATE, WINDOW = 30.0, 10
+
+
+def library_motions(n_frames: int, data, seed: int = 0):
+    """Distinct copies of the Bandai walks, `n_frames` frames in all (host arrays)."""
+    import jaxmotion
+
+    base = jaxmotion.load_library(jaxmotion.mocap_dir(data) / "bandai-walk", bones="keep", frame_rate=RATE)
+    rng = np.random.default_rng(seed)
+    out, total, n = [], 0, 0
+    while total < n_frames:
+        clip = base.clips[n % len(base.clips)]
+        n += 1
+        warp = rng.uniform(0.9, 1.1)
+        # Played `warp` times as fast: resampled to RATE / warp, then labelled RATE.
+        warped = jaxmotion.resample(clip, RATE / warp)
+        rotations = np.array(warped.rotations)
+        noise = np.asarray(jaxmotion.rotation_exp(rng.normal(0, math.radians(1.0), (rotations.shape[1], 3))))
+        rotations = rotations @ noise[None]
+        heading = rng.uniform(-math.pi, math.pi)
+        turn = np.asarray(jaxmotion.axis_rotation("y", heading))
+        rotations[:, 0] = turn @ rotations[:, 0]
+        root = np.asarray(warped.root_translation) @ turn.T + np.array(
+            [rng.uniform(-5, 5), 0, rng.uniform(-5, 5)]
+        )
+        frames = min(rotations.shape[0], n_frames - total)
+        if frames < WINDOW + 2:
+            break
+        translations = warped.joint_translations
+        out.append(
+            jaxmotion.Motion(
+                skeleton=warped.skeleton,
+                rotations=rotations[:frames],
+                root_translation=root[:frames],
+                frame_rate=RATE,
+                joint_translations=None if translations is None else np.asarray(translations)[:frames],
+                name=f"{clip.name}#{n}",
+            )
+        )
+        total += frames
+    return out
+
+
+def job(motions):
+    """Kinematics, momentum, transitions, graph, pruning, density: the measured job."""
+    import jaxmotion
+
+    source = jaxmotion.concatenate(motions)
+    positions = np.asarray(jaxmotion.forward_kinematics(source)[0])
+    mom = jaxmotion.momentum(source, jaxmotion.body_model(source.skeleton))
+    cut = np.cumsum([m.num_frames for m in motions])[:-1]
+    split = lambda x: np.split(np.asarray(x), cut)
+    transitions = jaxmotion.sparse_transitions(
+        split(positions),
+        split(mom.linear),
+        split(mom.angular),
+        jaxmotion.Thresholds(**THRESHOLDS),
+        window=WINDOW,
+    )
+    start = transitions.start
+    graph = jaxmotion.graph_from_transitions(
+        transitions.clip_frames,
+        WINDOW,
+        start[transitions.pairs[:, 0]],
+        start[transitions.pairs[:, 1]] + WINDOW,
+        pairs=transitions.pairs,
+        distance=transitions.point_cloud,
+    )
+    pruned, _ = jaxmotion.prune(graph)
+    return transitions, pruned, jaxmotion.density(pruned), jaxmotion.average_transition_distance(pruned)
+
+
+def one(n_frames: int, data) -> dict:
+    motions = library_motions(n_frames, data)
+    start = time.perf_counter()
+    transitions, pruned, density, distance = job(motions)
+    seconds = time.perf_counter() - start
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    return dict(
+        frames=sum(m.num_frames for m in motions),
+        transitions=transitions.num_transitions,
+        seconds=seconds,
+        peak_rss_mib=peak,
+        nodes=pruned.num_nodes,
+        density=density,
+        average_distance=distance,
+    )
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m benchmarks.scale", description=__doc__.splitlines()[0])
+    p.add_argument("--sizes", type=int, nargs="+", default=[10_000, 30_000, 100_000])
+    p.add_argument("--data", default=None, help="the motion-capture folder (default: jaxmotion.mocap_dir())")
+    p.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)  # a size, in this process
+    args = p.parse_args(argv)
+    if args.one is not None:
+        print(json.dumps(one(args.one, args.data)))
+        return
+    rows = []
+    for n in args.sizes:
+        command = [sys.executable, "-m", "benchmarks.scale", "--one", str(n)]
+        if args.data:
+            command += ["--data", args.data]
+        out = subprocess.run(command, capture_output=True, text=True, check=False)
+        if out.returncode:
+            print(f"scale: frames={n} failed:\n{out.stderr[-3000:]}")
+            continue
+        row = json.loads(out.stdout.strip().splitlines()[-1])
+        rows.append(row)
+        print(
+            f"scale: frames={row['frames']} transitions={row['transitions']} seconds={row['seconds']:.1f} "
+            f"peak_rss_mib={row['peak_rss_mib']:.0f}"
+            f"  (pruned graph: {row['nodes']} nodes, density {row['density']:.2e}, "
+            f"average transition distance {row['average_distance']:.4f} m)",
+            flush=True,
+        )
+    for a, b in zip(rows, rows[1:], strict=False):
+        ratio = math.log(b["frames"] / a["frames"])
+        print(
+            f"growth {a['frames']} -> {b['frames']}: time exponent {math.log(b['seconds'] / a['seconds']) / ratio:.2f}, "
+            f"memory exponent {math.log(b['peak_rss_mib'] / a['peak_rss_mib']) / ratio:.2f}"
+        )
+    if len(rows) >= 2:
+        print(
+            f"memory ratio {rows[-1]['frames']} / {rows[0]['frames']}: {rows[-1]['peak_rss_mib'] / rows[0]['peak_rss_mib']:.1f}x"
+        )
+
+
+if __name__ == "__main__":
+    main()
