@@ -86,7 +86,8 @@ def run(
             a, window=window, exclude=window
         ),
         "momentum_distance (raw, N x N)": lambda: jaxmotion.momentum_distance(
-            momenta, momenta, momenta, momenta
+            jaxmotion.Momentum(linear=momenta, angular=momenta),
+            jaxmotion.Momentum(linear=momenta, angular=momenta),
         ),
     }
     rows = [(f"numpy per-pair loop ({pairs} pairs, extrapolated)", loop)]

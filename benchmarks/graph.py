@@ -17,8 +17,9 @@ import numpy as np
 
 import jaxmotion
 from benchmarks._timing import best_time, print_table
-from experiments.threshold_study import build_database, configurations, load_clips, threshold_ranges
 
+# The threshold study's protocol: CMU walks at 30 fps, windows of 10 frames.
+RATE, WINDOW = 30.0, 10
 NEIGHBOURS = [(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1) if (di, dj) != (0, 0)]
 
 
@@ -73,13 +74,14 @@ def main(argv=None):
     args = p.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     data = jaxmotion.mocap_dir()
-    motions = load_clips(data / "cmu16", "*.amc", 4 if args.quick else None)
+    paths = sorted((data / "cmu16").glob("*.amc"))[: 4 if args.quick else None]
+    motions = [jaxmotion.at_rate(jaxmotion.load(p), RATE) for p in paths]
     start = time.perf_counter()
-    _, db = build_database(motions)
+    db = jaxmotion.clip_database(motions, window=WINDOW).database
     db.point_cloud.block_until_ready()
     print(f"database: {len(motions)} clips, {db.clip.shape[0]} windows, {time.perf_counter() - start:.1f} s")
-    ranges = threshold_ranges(db, 4 if args.quick else 10)
-    rows = configurations(ranges)
+    grid = jaxmotion.report_configurations(jaxmotion.threshold_ranges(db, 4 if args.quick else 10))
+    rows = list(zip(grid.metric, grid.point_cloud, grid.linear, grid.angular, strict=True))
     metric, pc, lin, ang = rows[len(rows) - 1 - len(rows) // 3]  # a hybrid configuration mid-range
     tau = jaxmotion.Thresholds(pc, lin, ang)
     mask_fn = jax.jit(jaxmotion.transition_mask)
@@ -110,9 +112,8 @@ def main(argv=None):
     )
     print_table([("naive loop + networkx", naive), ("jaxmotion", ours)], reference="naive loop + networkx")
 
-    thresholds = jaxmotion.Thresholds(*(np.array([r[k] for r in rows]) for k in (1, 2, 3)))
     start = time.perf_counter()
-    jaxmotion.sweep(db, thresholds)
+    jaxmotion.sweep(db, grid.thresholds)
     sweep = time.perf_counter() - start
     sample = rows[:: max(len(rows) // 12, 1)]
     start = time.perf_counter()

@@ -12,7 +12,7 @@ import numpy as np
 
 import jaxmotion
 from experiments import _common
-from experiments.threshold_study import build_database, load_clips, threshold_ranges
+from experiments.threshold_study import build_database, load_clips
 
 
 def draw_graph(path, graph, pruning, names):
@@ -93,7 +93,7 @@ def main(argv=None):
     data = jaxmotion.mocap_dir(args.data)
     motions = load_clips(data / "cmu16", "*.amc", 4 if args.quick else None)
     source, db = build_database(motions)
-    ranges = threshold_ranges(db, 3)
+    ranges = jaxmotion.threshold_ranges(db, 3)
     tau = jaxmotion.Thresholds(*(float(ranges[k][1]) for k in ("point_cloud", "linear", "angular")))
     graph, pruning = jaxmotion.prune(jaxmotion.motion_graph(db, jaxmotion.transition_mask(db, tau)))
     draw_graph(args.out / "graph.png", graph, pruning, [m.name for m in motions])

@@ -10,7 +10,7 @@ transition distance (mean point-cloud distance, metres, over the transitions of 
 
 Ranges. The report's ranges are garbled in its text (its point-cloud threshold starts at 0.003 m, its momentum
 thresholds run 10-100 and 1.5-15 in its units, ten equal steps each). Ours come from the measured
-distributions (see `threshold_ranges`): the point-cloud threshold between the 2nd and 60th percentiles of the
+distributions (see `jaxmotion.threshold_ranges`): the point-cloud threshold between the 2nd and 60th percentiles of the
 point-cloud distance at its local minima, the momentum thresholds between the 10th and 90th percentiles of the
 momentum distances at those minima. The sweeps are the report's: the point-cloud threshold (10), linear
 times angular (100), and all three (1000).
@@ -31,71 +31,14 @@ PC_LOW, PC_HIGH, MOMENTUM_LOW, MOMENTUM_HIGH = 0.02, 0.60, 0.10, 0.90
 CMU_CLIPS_QUICK, BANDAI_CLIPS_QUICK, STEPS_QUICK = 3, 4, 4
 
 
-def at_rate(motion):
-    """The clip at `RATE` fps. For an integer ratio (CMU's 120 fps) resampling keeps every n-th frame exactly,
-    so the frames are sliced rather than interpolated (`resample` compiles per clip length, which is slow)."""
-    ratio = motion.frame_rate / RATE
-    if abs(ratio - 1) < 1e-4:  # Bandai's frame time is 0.033333 s: 30.00003 fps
-        return motion
-    if abs(ratio - round(ratio)) > 1e-9:
-        return jaxmotion.resample(motion, RATE)
-    step = round(ratio)
-    translations = motion.joint_translations
-    return jaxmotion.Motion(
-        skeleton=motion.skeleton,
-        rotations=motion.rotations[::step],
-        root_translation=motion.root_translation[::step],
-        frame_rate=RATE,
-        joint_translations=None if translations is None else translations[::step],
-        name=motion.name,
-    )
-
-
 def load_clips(folder, pattern, limit):
-    return [at_rate(jaxmotion.load(p)) for p in sorted(folder.glob(pattern))[:limit]]
+    return [jaxmotion.at_rate(jaxmotion.load(p), RATE) for p in sorted(folder.glob(pattern))[:limit]]
 
 
 def build_database(motions):
-    """Database of the clips: kinematics and momentum of the concatenation, then the all-pairs kernels.
-
-    Kinematics and momentum run once on the concatenated clips (one compilation). Central differences are
-    wrong only at each clip's first and last frame, which no window's middle frame is.
-    """
-    source = jaxmotion.concatenate(motions)
-    positions = np.asarray(jaxmotion.forward_kinematics(source)[0])
-    mom = jaxmotion.momentum(source, jaxmotion.body_model(source.skeleton))
-    offsets = np.cumsum([m.num_frames for m in motions])[:-1]
-    split = lambda x: np.split(np.asarray(x), offsets)
-    db = jaxmotion.transition_database(
-        split(positions), split(mom.linear), split(mom.angular), window=WINDOW, dtype=jnp.float32
-    )
-    return source, db
-
-
-def threshold_ranges(db, steps):
-    """Ten (or `steps`) equal steps per distance, from its measured distribution.
-
-    Point cloud: between the 2nd and the 60th percentile of the point-cloud distance at its own local minima
-    (the candidates it can select). Momentum: between the 10th and the 90th percentile of each momentum
-    distance at those same point-cloud minima, since in the hybrid metric the momentum thresholds filter them.
-    """
-    allowed = np.asarray(db.allowed())
-    pc = np.asarray(db.point_cloud)
-    minima = np.asarray(jaxmotion.local_minima(pc, rows=db.clip, cols=db.clip)) & allowed
-    ranges = {"point_cloud": np.linspace(*np.quantile(pc[minima], [PC_LOW, PC_HIGH]), steps)}
-    for name in ("linear", "angular"):
-        d = np.asarray(getattr(db, name))[minima]
-        ranges[name] = np.linspace(*np.quantile(d, [MOMENTUM_LOW, MOMENTUM_HIGH]), steps)
-    return ranges
-
-
-def configurations(ranges):
-    pc, lin, ang = ranges["point_cloud"], ranges["linear"], ranges["angular"]
-    inf = np.inf
-    rows = [("point_cloud", t, inf, inf) for t in pc]
-    rows += [("momentum", inf, a, b) for a in lin for b in ang]
-    rows += [("hybrid", t, a, b) for t in pc for a in lin for b in ang]
-    return rows
+    """The clips' concatenation and database (`jaxmotion.clip_database`, float32 kernels)."""
+    lib = jaxmotion.clip_database(motions, window=WINDOW, dtype=jnp.float32)
+    return lib.motion, lib.database
 
 
 def spearman(x, y):
@@ -283,9 +226,15 @@ def study(name, motions, out, quick):
     _, db = build_database(motions)
     db.point_cloud.block_until_ready()
     db_seconds = time.perf_counter() - start
-    ranges = threshold_ranges(db, STEPS_QUICK if quick else STEPS)
-    rows = configurations(ranges)
-    thresholds = jaxmotion.Thresholds(*(np.array([r[k] for r in rows]) for k in (1, 2, 3)))
+    ranges = jaxmotion.threshold_ranges(
+        db,
+        STEPS_QUICK if quick else STEPS,
+        point_cloud=(PC_LOW, PC_HIGH),
+        momentum=(MOMENTUM_LOW, MOMENTUM_HIGH),
+    )
+    grid = jaxmotion.report_configurations(ranges)
+    thresholds = grid.thresholds
+    rows = list(zip(grid.metric, grid.point_cloud, grid.linear, grid.angular, strict=True))
     start = time.perf_counter()
     result = jaxmotion.sweep(db, thresholds, progress=lambda it: _common.progress(it, desc=f"{name} sweep"))
     sweep_seconds = time.perf_counter() - start

@@ -29,7 +29,7 @@ import numpy as np
 
 import jaxmotion
 from experiments import _common
-from jaxmotion import _fitting as fitting
+from jaxmotion import fitting
 
 RATE, WINDOW, MASS = 30.0, 10, 75.0
 # Joint positions are joint centres in both readers: CMU's bone `lfemur` starts at the hip, Bandai's
@@ -79,42 +79,13 @@ class Library(eqx.Module):
         return np.isin(np.asarray(self.database.clip), np.asarray(clips))
 
 
-def at_rate(motion: jaxmotion.Motion) -> jaxmotion.Motion:
-    """The clip at `RATE`: an integral rate ratio keeps every r-th frame, which is what `resample` computes,
-    without compiling it for every clip length (Bandai's 30.00003 fps counts as 30)."""
-    ratio = motion.frame_rate / RATE
-    step = round(ratio)
-    if step < 1 or abs(ratio - step) > 1e-4:
-        return jaxmotion.resample(motion, RATE)
-    return jaxmotion.Motion(
-        motion.skeleton,
-        motion.rotations[::step],
-        motion.root_translation[::step],
-        RATE,
-        None if motion.joint_translations is None else motion.joint_translations[::step],
-        motion.name,
-    )
-
-
 def library(paths, feet_names) -> Library:
-    motions = [at_rate(jaxmotion.load(p)) for p in paths]
-    motion = jaxmotion.concatenate(motions)
-    body = jaxmotion.body_model(motion.skeleton, mass=MASS)
-    # Kinematics and momentum of all clips in one call each (one compilation, not one per clip length).
-    # Central differences are wrong at the two frames where clips meet; the database only reads each
-    # window's middle frame, never a clip's first or last.
-    positions = jaxmotion.forward_kinematics(motion)[0]
-    momentum = jaxmotion.momentum(motion, body)
-    cut = np.cumsum([m.num_frames for m in motions])[:-1]
-    database = jaxmotion.transition_database(
-        np.split(np.asarray(positions), cut),
-        np.split(np.asarray(momentum.linear), cut),
-        np.split(np.asarray(momentum.angular), cut),
-        window=WINDOW,
-        dtype=jnp.float64,
+    motions = [jaxmotion.at_rate(jaxmotion.load(p), RATE) for p in paths]
+    clips = jaxmotion.clip_database(
+        motions, window=WINDOW, body=jaxmotion.body_model(motions[0].skeleton, mass=MASS), dtype=jnp.float64
     )
-    feet = tuple(motion.skeleton.index(n) for n in feet_names)
-    return Library(motion, positions, database, body, feet)
+    feet = tuple(clips.motion.skeleton.index(n) for n in feet_names)
+    return Library(clips.motion, clips.positions, clips.database, clips.body, feet)
 
 
 def train_problem(lib: Library, train, pairs, cost) -> fitting.FittingProblem:

@@ -10,13 +10,10 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
 
-
-def safe_sqrt(x: Array) -> Array:
-    """`sqrt(max(x, 0))` whose gradient is zero, not infinite or NaN, at `x <= 0`."""
-    positive = x > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1)), 0)
+from ._misc import namespace, safe_sqrt
 
 
 def safe_atan2(y: Array, x: Array) -> Array:
@@ -86,12 +83,15 @@ class Alignment(eqx.Module):
     """A rigid motion of the floor, or an array of them: `p ↦ R_y(theta) p + (x0, 0, z0)`.
 
     `point_cloud_distance(..., return_alignment=True)` returns one per pair of windows: the motion that carries
-    B's window onto A's.
+    B's window onto A's; `TransitionDatabase.alignment` holds them per pair of windows, and synthesis and path
+    following compose them along a walk. Fields may be JAX or numpy arrays; the methods compute with numpy when
+    every field involved is numpy (host-side graph work, which should not compile per shape), else with JAX.
+    Indexing (`alignment[i, j]`) indexes every field.
     """
 
-    theta: Float[Array, "*shape"]
-    x0: Float[Array, "*shape"]
-    z0: Float[Array, "*shape"]
+    theta: Float[ArrayLike, "*shape"]
+    x0: Float[ArrayLike, "*shape"]
+    z0: Float[ArrayLike, "*shape"]
 
     def __check_init__(self):
         if not (jnp.shape(self.theta) == jnp.shape(self.x0) == jnp.shape(self.z0)):
@@ -100,25 +100,75 @@ class Alignment(eqx.Module):
                 f"z0 {jnp.shape(self.z0)}"
             )
 
-    def apply(self, points: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3"]:
-        """Move points by this (single, scalar) alignment.
+    @staticmethod
+    def identity(shape: tuple[int, ...] = ()) -> "Alignment":
+        """The identity floor motion (numpy zeros of `shape`)."""
+        return Alignment(np.zeros(shape), np.zeros(shape), np.zeros(shape))
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return jnp.shape(self.theta)
+
+    def __getitem__(self, index) -> "Alignment":
+        return Alignment(self.theta[index], self.x0[index], self.z0[index])
+
+    def rotate(self, vectors: Float[ArrayLike, "*batch 3"]) -> Float[ArrayLike, "*batch 3"]:
+        """Turn vectors (velocities, momenta) by the rotation alone: `R_y(theta) v`.
 
         **Arguments:**
 
-        - `points`: points `(x, y, z)` in the last axis, any leading shape. For an array of alignments, use
-            `jax.vmap`.
+        - `vectors`: `(x, y, z)` in the last axis; the alignment's shape broadcasts against the leading axes.
+
+        **Returns:**
+
+        The turned vectors, of the broadcast shape.
+        """
+        xp = namespace(self.theta, vectors)
+        c, s = xp.cos(self.theta), xp.sin(self.theta)
+        x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
+        return xp.stack([c * x + s * z, xp.broadcast_to(y, (c * x).shape), c * z - s * x], axis=-1)
+
+    def apply(self, points: Float[ArrayLike, "*batch 3"]) -> Float[ArrayLike, "*batch 3"]:
+        """Move points by this alignment.
+
+        **Arguments:**
+
+        - `points`: points `(x, y, z)` in the last axis; the alignment's shape broadcasts against the leading
+            axes (a single alignment moves every point; one per point moves each by its own).
 
         **Returns:**
 
         `R_y(theta) p + (x0, 0, z0)` for every point `p`.
         """
-        if jnp.ndim(self.theta) != 0:
-            raise ValueError(
-                f"Alignment.apply needs a single alignment, got theta of shape {jnp.shape(self.theta)}"
-            )
-        theta = jnp.broadcast_to(self.theta, points.shape[:-1])
-        shift = jnp.stack([self.x0, jnp.zeros_like(self.x0), self.z0])
-        return rotate_y(points, theta) + shift.reshape((1,) * (points.ndim - 1) + (3,))
+        xp = namespace(self.theta, points)
+        turned = self.rotate(points)
+        zero = xp.zeros_like(turned[..., 1])
+        return turned + xp.stack([self.x0 + zero, zero, self.z0 + zero], axis=-1)
+
+    def compose(self, other: "Alignment") -> "Alignment":
+        """`self ∘ other`: the floor motion that applies `other` first, then `self` (shapes broadcast).
+
+        **Arguments:**
+
+        - `other`: an `Alignment`.
+
+        **Returns:**
+
+        The `Alignment` with `theta = theta_1 + theta_2` and shift `R_y(theta_1) t_2 + t_1`.
+        """
+        xp = namespace(self.theta, other.theta)
+        c, s = xp.cos(self.theta), xp.sin(self.theta)
+        return Alignment(
+            self.theta + other.theta,
+            c * other.x0 + s * other.z0 + self.x0,
+            -s * other.x0 + c * other.z0 + self.z0,
+        )
+
+    def inverse(self) -> "Alignment":
+        """The floor motion that undoes this one: `p ↦ R_y(−theta) (p − t)`."""
+        xp = namespace(self.theta)
+        c, s = xp.cos(self.theta), xp.sin(self.theta)
+        return Alignment(-self.theta, -(c * self.x0 - s * self.z0), -(s * self.x0 + c * self.z0))
 
 
 def floor_alignment(

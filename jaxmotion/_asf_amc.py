@@ -6,10 +6,9 @@ import pathlib
 import jax
 import numpy as np
 
-from ._bvh import parse_number, read_text_lines
-from ._errors import MotionFileError
-from ._kinematics import euler_to_matrix
+from ._errors import MotionFileError, parse_number, read_text_lines
 from ._motion import Motion, Skeleton
+from ._rotations import euler_to_matrix
 
 _INCH = 0.0254
 _ROTATION_DOFS = ("rx", "ry", "rz")

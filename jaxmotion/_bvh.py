@@ -5,33 +5,12 @@ import pathlib
 import jax
 import numpy as np
 
-from ._errors import MotionFileError
-from ._kinematics import euler_to_matrix, matrix_to_euler
+from ._errors import MotionFileError, parse_number, read_text_lines
 from ._motion import POSITION_CHANNELS, ROTATION_CHANNELS, Motion, Skeleton
+from ._rotations import euler_to_matrix, matrix_to_euler
 
 _CHANNELS = {c.lower(): c for c in POSITION_CHANNELS + ROTATION_CHANNELS}
 _DEFAULT_ROTATION_ORDER = "ZXY"
-
-
-def read_text_lines(path: str | os.PathLike) -> list[str]:
-    """The lines of a text file, for the readers: any of LF, CRLF, CR; undecodable bytes become U+FFFD."""
-    try:
-        data = pathlib.Path(path).read_bytes()
-    except OSError as error:
-        raise MotionFileError(path, None, f"cannot read the file ({error.strerror or error})") from error
-    text = data.decode("utf-8", errors="replace")
-    return text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
-
-
-def parse_number(path, line: int, token: str, what: str) -> float:
-    """`float(token)`, or a `MotionFileError` naming `what` if it is not a finite number."""
-    try:
-        value = float(token)
-    except ValueError:
-        raise MotionFileError(path, line, f"{what}: {token!r} is not a number") from None
-    if not math.isfinite(value):
-        raise MotionFileError(path, line, f"{what}: {token!r} is not a finite number")
-    return value
 
 
 class _Tokens:

@@ -46,7 +46,9 @@ from jax import lax
 from jax.sharding import Mesh
 from jaxtyping import Array, Float, Int
 
-from ._alignment import Alignment, safe_atan2, safe_sqrt
+from ._alignment import Alignment, safe_atan2
+from ._misc import safe_sqrt
+from ._momentum import Momentum
 from ._sharding import device_count, map_row_blocks, row_blocks, unblock_rows
 
 _PRECISION = lax.Precision.HIGHEST
@@ -666,10 +668,8 @@ def _momentum_rows(pa, la, theta, pb, lb, *, dt):
 
 @eqx.filter_jit
 def momentum_distance(
-    pa: Float[Array, "frames_a 3"],
-    pb: Float[Array, "frames_b 3"],
-    la: Float[Array, "frames_a 3"],
-    lb: Float[Array, "frames_b 3"],
+    a: Momentum,
+    b: Momentum,
     *,
     alignment: Alignment | Float[Array, "n m"] | None = None,
     offset: int = 0,
@@ -680,8 +680,8 @@ def momentum_distance(
 
     **Arguments:**
 
-    - `pa`, `pb`: linear momentum per frame (kg m/s), Y up.
-    - `la`, `lb`: angular momentum per frame about the centre of mass (kg m²/s).
+    - `a`, `b`: the two clips' `Momentum`s: `linear` per frame (kg m/s, Y up) and `angular` per frame about
+        the centre of mass (kg m²/s), `p` and `L` below.
     - `alignment`: `None` for the raw distances of the report, `‖p_A[i] − p_B[j]‖`. Otherwise the pairs'
         floor alignments (an `Alignment`, or its `theta`), shape `(n, m)` as returned by
         `point_cloud_distance(..., return_alignment=True)`: then `‖p_A[i+offset] − R_y(θ[i, j]) p_B[j+offset]‖`,
@@ -698,8 +698,13 @@ def momentum_distance(
     `(linear, angular)`, each `(frames_a, frames_b)` without alignment and `(n, m)` with it.
     """
     dt = _working_dtype(dtype)
-    pa, pb, la, lb = (jnp.asarray(x) for x in (pa, pb, la, lb))
-    for name, x, like in (("pa", pa, None), ("pb", pb, None), ("la", la, pa), ("lb", lb, pb)):
+    pa, pb, la, lb = (jnp.asarray(x) for x in (a.linear, b.linear, a.angular, b.angular))
+    for name, x, like in (
+        ("a.linear", pa, None),
+        ("b.linear", pb, None),
+        ("a.angular", la, pa),
+        ("b.angular", lb, pb),
+    ):
         if x.ndim != 2 or x.shape[1] != 3 or (like is not None and x.shape != like.shape):
             raise ValueError(
                 f"{name} must have shape (frames, 3) matching its clip's other momentum, got {x.shape}"

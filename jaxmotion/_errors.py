@@ -1,4 +1,6 @@
+import math
 import os
+import pathlib
 
 
 class MotionFileError(ValueError):
@@ -17,3 +19,24 @@ class MotionFileError(ValueError):
         self.reason = reason
         where = self.path if line is None else f"{self.path}, line {line}"
         super().__init__(f"{where}: {reason}")
+
+
+def read_text_lines(path: str | os.PathLike) -> list[str]:
+    """The lines of a text file, for the readers: any of LF, CRLF, CR; undecodable bytes become U+FFFD."""
+    try:
+        data = pathlib.Path(path).read_bytes()
+    except OSError as error:
+        raise MotionFileError(path, None, f"cannot read the file ({error.strerror or error})") from error
+    text = data.decode("utf-8", errors="replace")
+    return text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
+
+
+def parse_number(path, line: int, token: str, what: str) -> float:
+    """`float(token)`, or a `MotionFileError` naming `what` if it is not a finite number."""
+    try:
+        value = float(token)
+    except ValueError:
+        raise MotionFileError(path, line, f"{what}: {token!r} is not a number") from None
+    if not math.isfinite(value):
+        raise MotionFileError(path, line, f"{what}: {token!r} is not a finite number")
+    return value

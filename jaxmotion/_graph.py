@@ -10,13 +10,13 @@ The graph is combinatorial and small (hundreds to thousands of nodes), so it liv
 that precedes it (distances, minima, thresholds) is JAX.
 """
 
-from collections.abc import Callable, Iterable
-
 import equinox as eqx
 import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
 from jaxtyping import Bool, Float, Int
 
-from ._transitions import Thresholds, TransitionDatabase, neighbourhoods, sparse_transition_masks, undominated
+from ._transitions import TransitionDatabase
 
 
 class MotionGraph(eqx.Module):
@@ -171,21 +171,26 @@ def motion_graph(database: TransitionDatabase, mask: Bool[np.ndarray, "w w"]) ->
     if mask.shape != (w, w):
         raise ValueError(f"motion_graph: `mask` must have shape ({w}, {w}), got {mask.shape}")
     i, j = np.nonzero(mask)
-    start = np.asarray(database.start)
+    return _graph_of_pairs(database, i, j, np.asarray(database.start), np.asarray(database.point_cloud))
+
+
+def _graph_of_pairs(database: TransitionDatabase, i, j, start, point_cloud) -> MotionGraph:
+    """The graph of the database's transitions `(i[n], j[n])`, from host copies of its `start` and
+    `point_cloud` (taken once by a sweep that builds many graphs)."""
     return graph_from_transitions(
         database.clip_frames,
         database.window,
         start[i],
         start[j] + database.window,
         pairs=np.stack([i, j], axis=1),
-        distance=np.asarray(database.point_cloud)[i, j],
+        distance=point_cloud[i, j],
     )
 
 
 def strongly_connected_components(
     num_nodes: int, src: Int[np.ndarray, " e"], dst: Int[np.ndarray, " e"]
 ) -> Int[np.ndarray, " v"]:
-    """Strongly connected components of a directed graph (Tarjan's algorithm, iterative, O(V + E)).
+    """Strongly connected components of a directed graph (`scipy.sparse.csgraph.connected_components`).
 
     **Arguments:**
 
@@ -194,8 +199,9 @@ def strongly_connected_components(
 
     **Returns:**
 
-    A component label per node, `0 .. components - 1`, in the order Tarjan's algorithm closes them (a
-    reverse topological order of the condensation).
+    A component label per node, `0 .. components - 1` (two nodes share a label exactly when each reaches
+    the other), in the order scipy's Pearce-Tarjan search closes them: a reverse topological order of the
+    condensation (every edge goes to an equal or lower label).
     """
     src = np.asarray(src, dtype=np.int64).reshape(-1)
     dst = np.asarray(dst, dtype=np.int64).reshape(-1)
@@ -203,50 +209,11 @@ def strongly_connected_components(
         raise ValueError(f"strongly_connected_components: `src` {src.shape} and `dst` {dst.shape} differ")
     if src.size and (min(src.min(), dst.min()) < 0 or max(src.max(), dst.max()) >= num_nodes):
         raise ValueError(f"strongly_connected_components: an edge names a node outside 0..{num_nodes - 1}")
-    order = np.argsort(src, kind="stable")
-    adjacency = dst[order].tolist()
-    first = np.searchsorted(src[order], np.arange(num_nodes + 1)).tolist()
-    index = [-1] * num_nodes
-    low = [0] * num_nodes
-    on_stack = [False] * num_nodes
-    label = [-1] * num_nodes
-    stack: list[int] = []
-    counter = components = 0
-    for root in range(num_nodes):
-        if index[root] >= 0:
-            continue
-        index[root] = low[root] = counter
-        counter += 1
-        stack.append(root)
-        on_stack[root] = True
-        work = [[root, first[root]]]
-        while work:
-            frame = work[-1]
-            v, k = frame
-            if k < first[v + 1]:
-                frame[1] = k + 1
-                w = adjacency[k]
-                if index[w] < 0:
-                    index[w] = low[w] = counter
-                    counter += 1
-                    stack.append(w)
-                    on_stack[w] = True
-                    work.append([w, first[w]])
-                elif on_stack[w] and index[w] < low[v]:
-                    low[v] = index[w]
-                continue
-            work.pop()
-            if work and low[v] < low[work[-1][0]]:
-                low[work[-1][0]] = low[v]
-            if low[v] == index[v]:
-                while True:
-                    w = stack.pop()
-                    on_stack[w] = False
-                    label[w] = components
-                    if w == v:
-                        break
-                components += 1
-    return np.asarray(label, dtype=np.int64)
+    if num_nodes == 0:
+        return np.zeros(0, dtype=np.int64)
+    adjacency = scipy.sparse.csr_array((np.ones(src.size), (src, dst)), shape=(num_nodes, num_nodes))
+    _, labels = scipy.sparse.csgraph.connected_components(adjacency, directed=True, connection="strong")
+    return labels.astype(np.int64)
 
 
 def prune(graph: MotionGraph) -> tuple[MotionGraph, Pruning]:
@@ -326,136 +293,3 @@ def average_transition_distance(graph: MotionGraph) -> float:
     """
     d = graph.edge_distance[graph.edge_transition]
     return float(d.mean()) if d.size else float("nan")
-
-
-class SweepResult(eqx.Module):
-    """Graph measures for each threshold configuration of a sweep (arrays of shape `(configs,)`).
-
-    `candidates`: transitions before pruning; `nodes`, `edges`, `transitions`: of the pruned graph;
-    `density`, `average_distance`: of the pruned graph (`density_full`, `average_distance_full` of the full
-    one); `frames_kept`: fraction of the frames the pruned graph holds.
-    """
-
-    candidates: Int[np.ndarray, " c"]
-    nodes: Int[np.ndarray, " c"]
-    edges: Int[np.ndarray, " c"]
-    transitions: Int[np.ndarray, " c"]
-    density: Float[np.ndarray, " c"]
-    average_distance: Float[np.ndarray, " c"]
-    density_full: Float[np.ndarray, " c"]
-    average_distance_full: Float[np.ndarray, " c"]
-    frames_kept: Float[np.ndarray, " c"]
-
-
-def sweep(
-    database: TransitionDatabase,
-    thresholds: Thresholds,
-    *,
-    memory: int = 2**28,
-    progress: Callable[[Iterable], Iterable] = lambda it: it,
-) -> SweepResult:
-    """Build, prune and measure one motion graph per threshold configuration.
-
-    Vectorised over configurations. Configurations that use the same distances share one candidate region:
-    the allowed entries within their loosest thresholds, less those that a neighbour beats in every used
-    distance (never a local minimum, whatever the thresholds). Its neighbourhoods are gathered once; for each
-    value of the first used threshold (the point cloud's, in the hybrid sweep) the region is narrowed to that
-    threshold and the masks of a batch of configurations come from one jitted call
-    (`sparse_transition_masks`). Each graph is then built and pruned in numpy.
-
-    **Arguments:**
-
-    - `database`: the window distances.
-    - `thresholds`: `Thresholds` with leaves of shape `(configs,)`.
-    - `memory`: bytes a batched mask call may use; sets the batch size.
-    - `progress`: wraps the list of groups of configurations (a progress bar, say).
-
-    **Returns:**
-
-    A `SweepResult`, in the order of `thresholds`.
-    """
-    names = ("point_cloud", "linear", "angular")
-    tau = np.stack(
-        [np.atleast_1d(np.asarray(getattr(thresholds, n), dtype=np.float64)) for n in names], axis=1
-    )
-    if tau.ndim != 2:
-        raise ValueError(f"sweep: thresholds must have shape (configs,), got {tau.shape[:1] + tau.shape[2:]}")
-    if np.any(tau <= 0) or np.any(np.isnan(tau)):
-        raise ValueError("sweep: thresholds must be positive")
-    configs = tau.shape[0]
-    used = np.isfinite(tau)
-    if not used.any(axis=1).all():
-        raise ValueError(f"sweep: configuration {int(np.argmin(used.any(axis=1)))} has no finite threshold")
-    allowed = np.asarray(database.allowed())
-    matrices = [np.asarray(getattr(database, n)) for n in names]
-    patterns = np.unique(used, axis=0)
-    groups = []  # (pattern index, first used distance, its threshold, members)
-    for p, pattern in enumerate(patterns):
-        members = np.flatnonzero(np.all(used == pattern, axis=1))
-        first = int(np.argmax(pattern))
-        for value in np.unique(tau[members, first]):
-            groups.append((p, first, value, members[tau[members, first] == value]))
-
-    regions = {}
-
-    def region(p):
-        """Rows, columns and neighbourhoods of pattern `p`'s candidate region (computed once)."""
-        if p not in regions:
-            pattern, members = patterns[p], np.flatnonzero(np.all(used == patterns[p], axis=1))
-            inside = allowed.copy()
-            for k in np.flatnonzero(pattern):
-                # A hair looser than the thresholds: the masks decide, in the distances' own precision.
-                inside &= matrices[k] <= tau[members, k].max() * (1 + 1e-6)
-            rows, cols = np.nonzero(inside)
-            values = neighbourhoods(database, rows, cols)
-            keep = undominated(values, pattern)
-            regions.clear()  # one pattern's region at a time: groups come pattern by pattern
-            regions[p] = rows[keep], cols[keep], values[keep]
-        return regions[p]
-
-    frames_total = sum(database.clip_frames)
-    start = np.asarray(database.start)
-    point_cloud = matrices[0]
-    out: dict[str, np.ndarray] = {
-        name: np.zeros(configs, dtype=np.float64 if name in _FLOAT_FIELDS else np.int64)
-        for name in SweepResult.__dataclass_fields__
-    }
-    for p, first, value, members in progress(groups):
-        rows, cols, values = region(p)
-        narrow = values[:, 0, first] <= value * (1 + 1e-6)
-        rows, cols, values = rows[narrow], cols[narrow], values[narrow]
-        # Pad the entries and the batch to powers of two so that few shapes compile; padded entries are +inf,
-        # never candidates.
-        size = 1 << int(np.ceil(np.log2(max(rows.size, 1))))
-        values = np.concatenate(
-            [values, np.full((size - rows.size, *values.shape[1:]), np.inf, values.dtype)]
-        )
-        chunk = int(np.clip(memory // values.nbytes, 1, 128))
-        for s in range(0, members.size, chunk):
-            batch = members[s : s + chunk]
-            padded = np.resize(batch, 1 << int(np.ceil(np.log2(batch.size))))
-            masks = np.asarray(sparse_transition_masks(values, tau[padded]))[:, : rows.size]
-            for c, mask in zip(batch, masks, strict=False):
-                i, j = rows[mask], cols[mask]
-                full = graph_from_transitions(
-                    database.clip_frames,
-                    database.window,
-                    start[i],
-                    start[j] + database.window,
-                    pairs=np.stack([i, j], axis=1),
-                    distance=point_cloud[i, j],
-                )
-                pruned, pruning = prune(full)
-                out["candidates"][c] = full.num_transitions
-                out["nodes"][c] = pruned.num_nodes
-                out["edges"][c] = pruned.num_edges
-                out["transitions"][c] = pruned.num_transitions
-                out["density"][c] = density(pruned)
-                out["average_distance"][c] = average_transition_distance(pruned)
-                out["density_full"][c] = density(full)
-                out["average_distance_full"][c] = average_transition_distance(full)
-                out["frames_kept"][c] = pruning.frames_after / frames_total
-    return SweepResult(**out)
-
-
-_FLOAT_FIELDS = ("density", "average_distance", "density_full", "average_distance_full", "frames_kept")

@@ -5,17 +5,10 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._body import BodyModel
-from ._kinematics import (
-    _forward_kinematics_batch,
-    _frames,
-    _kernel_frames,
-    _matmul,
-    _matvec,
-    _pad_frames,
-    matrix_to_euler,
-    rotation_log,
-)
+from ._kinematics import _forward_kinematics_batch, _matmul, _matvec
+from ._misc import host_slice, kernel_frames, pad_frames
 from ._motion import Motion, local_translations
+from ._rotations import matrix_to_euler, rotation_log
 
 SCHEMES = ("central", "report")
 # Euler decomposition used by the report scheme, R = Rx Ry Rz; its angle rates stand in for ω.
@@ -27,16 +20,17 @@ class Momentum(eqx.Module):
 
     **Fields:**
 
-    - `com`: `(T, 3)` centre of mass, metres.
-    - `com_velocity`: `(T, 3)` its velocity, m/s (`linear / total mass`).
     - `linear`: `(T, 3)` linear momentum `Σ mᵢ vᵢ`, kg m/s.
     - `angular`: `(T, 3)` angular momentum about the centre of mass, kg m²/s.
+    - `com`: `(T, 3)` centre of mass, metres; `None` where only the momenta are known (as when
+        `transition_database` compares momenta given as arrays).
+    - `com_velocity`: `(T, 3)` its velocity, m/s (`linear / total mass`), or `None` likewise.
     """
 
-    com: Float[Array, "T 3"]
-    com_velocity: Float[Array, "T 3"]
     linear: Float[Array, "T 3"]
     angular: Float[Array, "T 3"]
+    com: Float[Array, "T 3"] | None = None
+    com_velocity: Float[Array, "T 3"] | None = None
 
 
 def _difference_frames(scheme: str, size: int, num_frames: Array) -> tuple[Array, Array]:
@@ -115,8 +109,8 @@ def momentum(motion: Motion, body: BodyModel, *, scheme: str = "central") -> Mom
             f"momentum: `body` is attached to joint {max(body.joints)}, the skeleton has {motion.skeleton.num_joints}"
         )
     frames = (motion.rotations, motion.root_translation, motion.joint_translations)
-    rotations, root_translation, joint_translations = _pad_frames(
-        _kernel_frames(motion.num_frames, *frames), *frames
+    rotations, root_translation, joint_translations = pad_frames(
+        kernel_frames(motion.num_frames, *frames), *frames
     )
     out = _momentum(
         motion.skeleton.parents,
@@ -130,4 +124,4 @@ def momentum(motion: Motion, body: BodyModel, *, scheme: str = "central") -> Mom
         scheme,
     )
     real = slice(0, motion.num_frames)
-    return jax.tree_util.tree_map(lambda x: _frames(x, real), out)
+    return jax.tree_util.tree_map(lambda x: host_slice(x, real), out)

@@ -1,11 +1,7 @@
-import os
-import pathlib
-
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 # BVH channel names, in the spelling the writer uses.
 POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
@@ -32,9 +28,9 @@ class Skeleton(eqx.Module):
 
     names: tuple[str, ...] = eqx.field(static=True)
     parents: tuple[int, ...] = eqx.field(static=True)
-    offsets: Float[Array, "J 3"]
+    offsets: Float[ArrayLike, "J 3"]
     end_site_parents: tuple[int, ...] = eqx.field(static=True, default=())
-    end_site_offsets: Float[Array, "E 3"] = eqx.field(default_factory=lambda: jnp.zeros((0, 3)))
+    end_site_offsets: Float[ArrayLike, "E 3"] = eqx.field(default_factory=lambda: jnp.zeros((0, 3)))
     channels: tuple[tuple[str, ...], ...] | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
@@ -81,6 +77,9 @@ class Skeleton(eqx.Module):
 class Motion(eqx.Module):
     """A clip: a skeleton and its per-frame pose. Metres, Y up, seconds.
 
+    Arrays are JAX arrays, except inside the readers and `load`, which work on numpy arrays on the host (no
+    compilation per clip length) and hand back JAX arrays.
+
     Rotations are local rotation matrices: joint `j`'s orientation in the world is the product of the
     rotations from the root down to `j` (see `forward_kinematics`). Rotation matrices rather than quaternions
     because kinematics and inertia need them; `matrix_to_quaternion` and `slerp` interpolate.
@@ -98,10 +97,11 @@ class Motion(eqx.Module):
     """
 
     skeleton: Skeleton
-    rotations: Float[Array, "T J 3 3"]
-    root_translation: Float[Array, "T 3"]
+    # Frame and joint counts are not bound across fields here: `__check_init__` checks them, naming the field.
+    rotations: Float[ArrayLike, "_T _J 3 3"]
+    root_translation: Float[ArrayLike, "_T 3"]
     frame_rate: float = eqx.field(static=True)
-    joint_translations: Float[Array, "T J 3"] | None = None
+    joint_translations: Float[ArrayLike, "_T _J 3"] | None = None
     name: str = eqx.field(static=True, default="")
 
     def __check_init__(self):
@@ -133,7 +133,7 @@ class Motion(eqx.Module):
         """Seconds from the first to the last frame."""
         return (self.num_frames - 1) / self.frame_rate
 
-    def local_translations(self) -> Float[Array, "T J 3"]:
+    def local_translations(self) -> Float[ArrayLike, "T J 3"]:
         """Each joint's per-frame translation in its parent's frame (the root's: in the world), `(T, J, 3)`."""
         return local_translations(self.skeleton.offsets, self.root_translation, self.joint_translations)
 
@@ -148,64 +148,3 @@ def local_translations(offsets, root_translation, joint_translations):
         else xp.broadcast_to(offsets[None], (t,) + offsets.shape)
     )
     return xp.concatenate([root_translation[:, None], local[:, 1:]], axis=1)
-
-
-def load(
-    path: str | os.PathLike,
-    *,
-    skeleton: str | os.PathLike | Skeleton | None = None,
-    fold_static_root: bool = True,
-    **options,
-) -> Motion:
-    """Read a motion-capture clip, choosing the reader from the file's suffix.
-
-    **Arguments:**
-
-    - `path`: a `.bvh` file, or an `.amc` file.
-    - `skeleton`: for `.amc`, the skeleton: an `.asf` path or a `Skeleton` from `read_asf`. By default the one
-        `.asf` file in the same folder (an error if there is none or several).
-    - `fold_static_root`: if the root joint never moves (constant translation, identity rotation) and has a
-        single child, fold it into that child, so that `root_translation` is the moving pelvis. The
-        Bandai-Namco BVH files have such a `joint_Root`; without folding their root speed reads as zero.
-    - `options`: passed to the reader (`scale=` for `read_bvh`, `frame_rate=` for `read_amc`).
-
-    **Returns:**
-
-    A `Motion`. Bad files raise `MotionFileError` naming the file and line.
-    """
-    from ._asf_amc import read_amc
-    from ._bvh import read_bvh
-    from ._kinematics import fold_root
-
-    path = pathlib.Path(path)
-    suffix = path.suffix.lower()
-    if suffix == ".bvh":
-        if skeleton is not None:
-            raise ValueError("load: `skeleton` only applies to .amc files")
-        motion = read_bvh(path, **options)
-    elif suffix == ".amc":
-        if skeleton is None:
-            candidates = sorted(path.parent.glob("*.asf")) + sorted(path.parent.glob("*.ASF"))
-            if len(candidates) != 1:
-                raise ValueError(
-                    f"load: {path} needs its skeleton; found {len(candidates)} .asf files beside it "
-                    f"({', '.join(c.name for c in candidates) or 'none'}): pass `skeleton=`"
-                )
-            skeleton = candidates[0]
-        motion = read_amc(path, skeleton, **options)
-    else:
-        raise ValueError(f"load: cannot tell the format of {path} from its suffix {suffix!r} (.bvh or .amc)")
-    if fold_static_root and _root_is_static(motion):
-        # On host arrays: eager JAX would compile each operation anew for every clip length.
-        motion = jax.device_put(fold_root(jax.tree_util.tree_map(np.asarray, motion)))
-    return motion
-
-
-def _root_is_static(motion: Motion) -> bool:
-    skeleton = motion.skeleton
-    if len(skeleton.children(0)) != 1 or 0 in skeleton.end_site_parents:
-        return False
-    translation = np.asarray(motion.root_translation)
-    moves = np.max(np.abs(translation - translation[:1]))
-    turns = np.max(np.abs(np.asarray(motion.rotations)[:, 0] - np.eye(3)))
-    return bool(moves < 1e-9) and bool(turns < 1e-9)

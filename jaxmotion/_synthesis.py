@@ -12,6 +12,7 @@ by slerp. The alignments of the walk's transitions compose, so B continues where
 """
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -19,9 +20,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ._alignment import Alignment
+from ._clips import concatenate
 from ._graph import MotionGraph
-from ._kinematics import matrix_to_quaternion, quaternion_to_matrix, slerp
+from ._misc import out_edges
 from ._motion import Motion
+from ._rotations import matrix_to_quaternion, quaternion_to_matrix, slerp
 from ._transitions import TransitionDatabase
 
 
@@ -45,13 +49,13 @@ def ease_weights(window: int) -> Float[Array, " window"]:
 class Walk(eqx.Module):
     """A walk in a motion graph: a start node, the edges followed from it, and where on the floor it is put.
 
-    `transform` is the floor motion `(theta, x, z)` (as `Alignment`: rotation about +Y, then translation)
-    applied to the start node's frames; the walk's transitions compose onto it.
+    `transform` is the floor motion (an `Alignment`) applied to the start node's frames; the walk's
+    transitions compose onto it.
     """
 
     start: int
     edges: Int[np.ndarray, " n"]
-    transform: Float[np.ndarray, "3"] = eqx.field(default_factory=lambda: np.zeros(3))
+    transform: Alignment = eqx.field(default_factory=Alignment.identity)
 
     def nodes(self, graph: MotionGraph) -> np.ndarray:
         """The nodes visited, the start first."""
@@ -82,8 +86,7 @@ def random_walk(graph: MotionGraph, *, steps: int, seed: int, start: int | None 
     rng = np.random.default_rng(seed)
     start = int(rng.integers(graph.num_nodes)) if start is None and graph.num_nodes else start
     _check_walk_graph(graph, start)
-    order = np.argsort(graph.edge_src, kind="stable")
-    first = np.searchsorted(graph.edge_src[order], np.arange(graph.num_nodes + 1))
+    order, first = out_edges(graph.num_nodes, graph.edge_src)
     node, edges = start, []
     for _ in range(steps):
         out = order[first[node] : first[node + 1]]
@@ -104,7 +107,8 @@ class Synthesis(eqx.Module):
     - `source_a`, `source_b`: frames (in the concatenated clips) blended into each output frame; equal for a
         frame played unblended.
     - `alpha`: weight of `source_a` (1 for an unblended frame).
-    - `transform_a`, `transform_b`: the floor motions `(theta, x, z)` applied to each source frame.
+    - `transform_a`, `transform_b`: the floor motions (`Alignment`s of shape `(t,)`) applied to each source
+        frame.
     - `blended`: whether each output frame belongs to a transition window.
     """
 
@@ -112,31 +116,35 @@ class Synthesis(eqx.Module):
     source_a: Int[np.ndarray, " t"]
     source_b: Int[np.ndarray, " t"]
     alpha: Float[np.ndarray, " t"]
-    transform_a: Float[np.ndarray, "t 3"]
-    transform_b: Float[np.ndarray, "t 3"]
+    transform_a: Alignment
+    transform_b: Alignment
     blended: Bool[np.ndarray, " t"]
 
 
-def _compose(t1: np.ndarray, t2: np.ndarray) -> np.ndarray:
-    """Floor motions `(theta, x, z)`: `t1 ∘ t2`, i.e. apply `t2` first."""
-    c, s = np.cos(t1[0]), np.sin(t1[0])
-    return np.array([t1[0] + t2[0], c * t2[1] + s * t2[2] + t1[1], -s * t2[1] + c * t2[2] + t1[2]])
+class _Schedule(NamedTuple):
+    """Per output frame (or per run of frames, before concatenation): what `blend_frames` plays."""
+
+    source_a: Int[np.ndarray, " t"]
+    source_b: Int[np.ndarray, " t"]
+    alpha: Float[np.ndarray, " t"]
+    transform_a: Alignment
+    transform_b: Alignment
+    blended: Bool[np.ndarray, " t"]
 
 
-def _schedule(graph: MotionGraph, database: TransitionDatabase, walk: Walk):
+def _schedule(graph: MotionGraph, database: TransitionDatabase, walk: Walk) -> _Schedule:
     """Per output frame: source frames, blend weight, and the floor motions applied to A and to B."""
     k = database.window
     alpha = np.asarray(ease_weights(k))
     start = np.asarray(database.start)
-    align = np.stack([np.asarray(database.theta), np.asarray(database.x0), np.asarray(database.z0)], axis=-1)
-    transform = np.asarray(walk.transform, dtype=np.float64)
-    pieces = []
+    align = jax.tree.map(np.asarray, database.alignment)
+    transform = jax.tree.map(lambda x: np.asarray(x, dtype=np.float64), walk.transform)
+    runs: list[_Schedule] = []
 
     def play(a, b, w, ta, tb, blended):
         n = len(a)
-        pieces.append(
-            (a, b, w, np.broadcast_to(ta, (n, 3)), np.broadcast_to(tb, (n, 3)), np.full(n, blended))
-        )
+        spread = lambda t: jax.tree.map(lambda x: np.broadcast_to(x, (n,)), t)
+        runs.append(_Schedule(a, b, w, spread(ta), spread(tb), np.full(n, blended)))
 
     node = walk.start
     for edge in [*walk.edges.tolist(), None]:
@@ -150,11 +158,11 @@ def _schedule(graph: MotionGraph, database: TransitionDatabase, walk: Walk):
             i, j = graph.edge_pair[edge]
             if i < 0:
                 raise ValueError(f"synthesize: transition edge {edge} has no database windows")
-            after = _compose(transform, align[i, j])
+            after = transform.compose(align[i, j])
             play(start[i] + np.arange(k), start[j] + np.arange(k), alpha, transform, after, True)
             transform = after
         node = int(graph.edge_dst[edge])
-    return [np.concatenate(column) for column in zip(*pieces, strict=True)]
+    return jax.tree.map(lambda *x: np.concatenate(x), *runs)
 
 
 def _floor_rotation(theta: Float[Array, " t"]) -> Float[Array, "t 3 3"]:
@@ -170,13 +178,12 @@ def blend_frames(
     a: Int[Array, " t"],
     b: Int[Array, " t"],
     alpha: Float[Array, " t"],
-    ta: Float[Array, "t 3"],
-    tb: Float[Array, "t 3"],
+    ta: Alignment,
+    tb: Alignment,
 ) -> tuple[Float[Array, "t J 3 3"], Float[Array, "t 3"], Float[Array, "t J 3"] | None]:
     """Kovar's blend of frames `a` and `b` of one motion, as `synthesize` plays them (jitted, vmap-able).
 
-    Output frame `p` moves source frames `a[p]` and `b[p]` by the floor motions `ta[p]`, `tb[p]` (`(theta,
-    x, z)`: rotation about +Y, then translation), blends root positions and local translations linearly with
+    Output frame `p` moves source frames `a[p]` and `b[p]` by the floor motions `ta[p]`, `tb[p]`, blends root positions and local translations linearly with
     weight `alpha[p]` on `a`, and slerps every joint rotation (the moved root's included).
 
     **Arguments:**
@@ -185,7 +192,7 @@ def blend_frames(
         `joint_translations` (`None` if fixed).
     - `a`, `b`: source frame indices per output frame.
     - `alpha`: weight of `a` per output frame.
-    - `ta`, `tb`: floor motions of the `a` and `b` frames.
+    - `ta`, `tb`: floor motions of the `a` and `b` frames, `Alignment`s of shape `(t,)`.
 
     **Returns:**
 
@@ -193,12 +200,9 @@ def blend_frames(
     """
 
     def moved(frames, t):
-        r = _floor_rotation(t[:, 0])
+        r = _floor_rotation(t.theta)
         rot = rotations[frames].at[:, 0].set(r @ rotations[frames, 0])
-        pos = jnp.einsum("tij,tj->ti", r, root[frames]) + jnp.stack(
-            [t[:, 1], jnp.zeros_like(t[:, 1]), t[:, 2]], -1
-        )
-        return matrix_to_quaternion(rot), pos
+        return matrix_to_quaternion(rot), t.apply(root[frames])
 
     qa, pa = moved(a, ta)
     qb, pb = moved(b, tb)
@@ -212,42 +216,6 @@ def blend_frames(
         else w[:, :, None] * translations[a] + (1 - w)[:, :, None] * translations[b]
     )
     return quaternion_to_matrix(q), position, local
-
-
-def concatenate(motions: Sequence[Motion]) -> Motion:
-    """Clips of one skeleton and frame rate, one after another (the frame order of a `TransitionDatabase`).
-
-    **Arguments:**
-
-    - `motions`: the clips.
-
-    **Returns:**
-
-    One `Motion` holding all frames.
-    """
-    if not motions:
-        raise ValueError("concatenate: no motions")
-    first = motions[0]
-    for m in motions[1:]:
-        if m.skeleton.names != first.skeleton.names or m.skeleton.parents != first.skeleton.parents:
-            raise ValueError(f"concatenate: {m.name!r} has another skeleton than {first.name!r}")
-        if m.frame_rate != first.frame_rate:
-            raise ValueError(
-                f"concatenate: {m.name!r} is at {m.frame_rate} fps, {first.name!r} at {first.frame_rate}"
-            )
-    translations = [m.joint_translations for m in motions]
-    if any(t is None for t in translations):
-        translations = (
-            None if all(t is None for t in translations) else [m.local_translations() for m in motions]
-        )
-    return Motion(
-        skeleton=first.skeleton,
-        rotations=jnp.concatenate([m.rotations for m in motions]),
-        root_translation=jnp.concatenate([m.root_translation for m in motions]),
-        frame_rate=first.frame_rate,
-        joint_translations=None if translations is None else jnp.concatenate(translations),
-        name="+".join(m.name for m in motions),
-    )
 
 
 def synthesize(
@@ -289,157 +257,3 @@ def synthesize(
     return Synthesis(
         motion=motion, source_a=a, source_b=b, alpha=alpha, transform_a=ta, transform_b=tb, blended=blended
     )
-
-
-def _floor_apply(transform: np.ndarray, xz: np.ndarray) -> np.ndarray:
-    c, s = np.cos(transform[0]), np.sin(transform[0])
-    x, z = xz[..., 0], xz[..., 1]
-    return np.stack([c * x + s * z + transform[1], -s * x + c * z + transform[2]], axis=-1)
-
-
-class _PathSearch:
-    """Root floor trajectories of nodes and transitions, and the error of a walk against a path."""
-
-    def __init__(self, graph, database, source, path):
-        self.graph = graph
-        self.root = np.asarray(source.root_translation)[:, [0, 2]]
-        self.start = np.asarray(database.start)
-        self.align = np.stack(
-            [np.asarray(database.theta), np.asarray(database.x0), np.asarray(database.z0)], -1
-        )
-        self.alpha = np.asarray(ease_weights(database.window))
-        self.k = database.window
-        order = np.argsort(graph.edge_src, kind="stable")
-        first = np.searchsorted(graph.edge_src[order], np.arange(graph.num_nodes + 1))
-        self.out = [order[first[v] : first[v + 1]] for v in range(graph.num_nodes)]
-        self.path = path
-        self.length = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-
-    def target(self, s: np.ndarray) -> np.ndarray:
-        s = np.clip(s, 0.0, self.length[-1])
-        return np.stack(
-            [np.interp(s, self.length, self.path[:, 0]), np.interp(s, self.length, self.path[:, 1])], -1
-        )
-
-    def step(self, transform, edge):
-        """Floor positions played by following `edge` (its blend, then its destination node), new transform."""
-        g = self.graph
-        parts = []
-        if g.edge_transition[edge]:
-            i, j = g.edge_pair[edge]
-            after = _compose(transform, self.align[i, j])
-            a = _floor_apply(transform, self.root[self.start[i] + np.arange(self.k)])
-            b = _floor_apply(after, self.root[self.start[j] + np.arange(self.k)])
-            parts.append(self.alpha[:, None] * a + (1 - self.alpha[:, None]) * b)
-            transform = after
-        v = g.edge_dst[edge]
-        parts.append(_floor_apply(transform, self.root[g.node_start[v] : g.node_stop[v]]))
-        return np.concatenate(parts), transform
-
-    def error(self, last, s, xz):
-        """Squared distances to the path at equal arc length, and the arc length reached."""
-        travelled = s + np.cumsum(np.linalg.norm(np.diff(np.concatenate([last[None], xz]), axis=0), axis=1))
-        return np.sum((xz - self.target(travelled)) ** 2), travelled[-1]
-
-
-def follow_path(
-    graph: MotionGraph,
-    database: TransitionDatabase,
-    motions: Sequence[Motion] | Motion,
-    path: Float[np.ndarray, "p 2"],
-    *,
-    start: int = 0,
-    horizon: int = 3,
-    max_steps: int = 10_000,
-) -> Walk:
-    """A walk whose root follows a path on the floor (Kovar et al.'s path synthesis, searched greedily).
-
-    The walk is placed so that its start node begins at the path's first point heading along it. Then, at
-    every node, all continuations of `horizon` edges are scored by the mean squared floor distance between the
-    root and the path point at the same arc length (the root's travelled distance); the first edge of the best
-    one is taken. It stops once the root has travelled the path's length.
-
-    **Arguments:**
-
-    - `graph`: the (pruned) motion graph.
-    - `database`, `motions`: as for `synthesize`.
-    - `path`: `(p, 2)` floor points `(x, z)`, metres, `p >= 2`.
-    - `start`: the first node.
-    - `horizon`: edges looked ahead (the search costs out-degree ** horizon per step).
-    - `max_steps`: give up after this many edges (`ValueError`).
-
-    **Returns:**
-
-    The `Walk`, its `transform` placing it on the path.
-    """
-    path = np.asarray(path, dtype=np.float64)
-    if path.ndim != 2 or path.shape[1] != 2 or path.shape[0] < 2:
-        raise ValueError(f"follow_path: `path` must have shape (p, 2) with p >= 2, got {path.shape}")
-    if not isinstance(horizon, int) or horizon < 1:
-        raise ValueError(f"follow_path: `horizon` must be a positive int, got {horizon!r}")
-    _check_walk_graph(graph, start)
-    source = motions if isinstance(motions, Motion) else concatenate(motions)
-    search = _PathSearch(graph, database, source, path)
-    if search.length[-1] <= 0:
-        raise ValueError("follow_path: `path` has zero length")
-    # Heading of the start node's clip over the next half second (or what is left of the clip). On the floor,
-    # R_y(theta) turns a direction of angle atan2(z, x) by -theta.
-    clip_end = int(database.clip_offsets[graph.node_clip[start] + 1])
-    first = int(graph.node_start[start])
-    ahead = min(first + max(int(source.frame_rate // 2), 1), clip_end - 1)
-    dx, dz = search.root[ahead] - search.root[first]
-    px, pz = path[1] - path[0]
-    theta = np.arctan2(dz, dx) - np.arctan2(pz, px)
-    placed = np.array([theta, *(path[0] - _floor_apply(np.array([theta, 0.0, 0.0]), search.root[first]))])
-
-    transform = placed
-    xz = _floor_apply(transform, search.root[graph.node_start[start] : graph.node_stop[start]])
-    _, s = search.error(xz[0], 0.0, xz)
-    last = xz[-1]
-    node, edges = start, []
-    while s < search.length[-1]:
-        if len(edges) >= max_steps:
-            raise ValueError(f"follow_path: the path was not covered in {max_steps} edges")
-        choice = _best_first_edge(search, node, transform, last, s, horizon)
-        xz, transform = search.step(transform, choice)
-        _, s = search.error(last, s, xz)
-        last = xz[-1]
-        edges.append(choice)
-        node = int(graph.edge_dst[choice])
-    return Walk(start=start, edges=np.asarray(edges, dtype=np.int64), transform=placed)
-
-
-def _best_first_edge(search: _PathSearch, node: int, transform, last, s: float, horizon: int) -> int:
-    """The first edge of the continuation of `horizon` edges with the least mean squared path error."""
-    best_error, best_edge = np.inf, -1
-    # Depth-first over continuations; each entry: (node, transform, last point, arc length, error sum, frames,
-    # first edge, depth).
-    stack = [(node, transform, last, s, 0.0, 0, -1, 0)]
-    while stack:
-        v, t, p, arc, total, count, first, depth = stack.pop()
-        if depth == horizon or (depth and arc >= search.length[-1]):
-            if total / count < best_error:
-                best_error, best_edge = total / count, first
-            continue
-        if search.out[v].size == 0:
-            if depth:
-                stack.append((v, t, p, arc, total, count, first, horizon))
-            continue
-        for edge in search.out[v].tolist():
-            xz, after = search.step(t, edge)
-            error, reached = search.error(p, arc, xz)
-            stack.append(
-                (
-                    int(search.graph.edge_dst[edge]),
-                    after,
-                    xz[-1],
-                    reached,
-                    total + error,
-                    count + xz.shape[0],
-                    edge if depth == 0 else first,
-                    depth + 1,
-                )
-            )
-    if best_edge < 0:
-        raise ValueError(f"follow_path: node {node} has no out-edge; prune the graph first")
-    return best_edge

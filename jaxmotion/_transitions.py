@@ -22,7 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from ._alignment import Alignment
 from ._distances import momentum_distance, point_cloud_distance
+from ._momentum import Momentum
 
 METRICS = ("point_cloud", "momentum", "hybrid")
 
@@ -50,11 +52,11 @@ def _shifted(x: Float[Array, "n m"], di: int, dj: int) -> Float[Array, "n m"]:
 
 
 def local_minima(
-    distance: Float[ArrayLike, "n m"],
+    distance: Float[ArrayLike, "*shape"],
     *,
-    rows: Int[ArrayLike, " n"] | None = None,
-    cols: Int[ArrayLike, " m"] | None = None,
-) -> Bool[Array, "n m"]:
+    rows: Int[ArrayLike, " _n"] | None = None,
+    cols: Int[ArrayLike, " _m"] | None = None,
+) -> Bool[Array, "*shape"]:
     """The local minima of a distance matrix over the 8-neighbourhood of each entry.
 
     An entry is a minimum when it is strictly smaller than its neighbours that precede it in row-major order
@@ -173,26 +175,24 @@ class TransitionDatabase(eqx.Module):
         `j` after the best rotation about the vertical and translation on the floor.
     - `linear`, `angular`: distances between the whole-body linear (kg m/s) and angular (kg m^2/s) momenta at
         the middle frames of the two windows.
-    - `theta`, `x0`, `z0`: the alignment that carries window `j` onto window `i` (rotation about +Y by `theta`,
-        then translation by `(x0, 0, z0)`), as returned by the point-cloud kernel.
+    - `alignment`: the `(w, w)` `Alignment` that carries window `j` onto window `i`, as returned by the
+        point-cloud kernel.
     - `clip`: the clip of each window; `start`: its first frame in the concatenated frames.
     - `clip_frames`: frames per clip (static); `window`: frames per window (static).
     """
 
-    point_cloud: Float[Array, "w w"]
-    linear: Float[Array, "w w"]
-    angular: Float[Array, "w w"]
-    theta: Float[Array, "w w"]
-    x0: Float[Array, "w w"]
-    z0: Float[Array, "w w"]
-    clip: Int[Array, " w"]
-    start: Int[Array, " w"]
+    point_cloud: Float[ArrayLike, "w w"]
+    linear: Float[ArrayLike, "w w"]
+    angular: Float[ArrayLike, "w w"]
+    alignment: Alignment
+    clip: Int[ArrayLike, " w"]
+    start: Int[ArrayLike, " w"]
     clip_frames: tuple[int, ...] = eqx.field(static=True)
     window: int = eqx.field(static=True)
 
     def __check_init__(self):
         w = self.clip.shape[0]
-        for name in ("point_cloud", "linear", "angular", "theta", "x0", "z0"):
+        for name in ("point_cloud", "linear", "angular", "alignment"):
             if getattr(self, name).shape != (w, w):
                 raise ValueError(
                     f"TransitionDatabase: `{name}` must have shape ({w}, {w}), got {getattr(self, name).shape}"
@@ -339,15 +339,14 @@ def _database_matrices(positions, p, ell, kept, middles, *, window, heading_inva
     d, alignment = point_cloud_distance(
         positions, window=window, joint_weights=joint_weights, return_alignment=True, dtype=dtype
     )
+    clips = Momentum(linear=p, angular=ell)
     # Momenta are compared at the middle frame of each window: aligned, their matrices are indexed by window
     # start (like `d`), raw by frame.
     if heading_invariant:
-        lin, ang = momentum_distance(
-            p, p, ell, ell, alignment=alignment.theta, offset=window // 2, dtype=dtype
-        )
+        lin, ang = momentum_distance(clips, clips, alignment=alignment.theta, offset=window // 2, dtype=dtype)
         rows = kept
     else:
-        lin, ang = momentum_distance(p, p, ell, ell, dtype=dtype)
+        lin, ang = momentum_distance(clips, clips, dtype=dtype)
         rows = middles
     lin, ang = lin[rows[:, None], rows[None, :]], ang[rows[:, None], rows[None, :]]
     return dict(
@@ -355,9 +354,7 @@ def _database_matrices(positions, p, ell, kept, middles, *, window, heading_inva
         point_cloud=jnp.sqrt(jnp.maximum(d[grid], 0.0)),
         linear=lin,
         angular=ang,
-        theta=alignment.theta[grid],
-        x0=alignment.x0[grid],
-        z0=alignment.z0[grid],
+        alignment=alignment[grid],
     )
 
 

@@ -6,6 +6,11 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
+# Check every jaxtyping annotation of jaxmotion at call time (beartype), for modules imported from here on.
+from jaxtyping import install_import_hook  # noqa: E402
+
+install_import_hook("jaxmotion", "beartype.beartype")
+
 import jaxmotion  # noqa: E402
 
 

@@ -300,19 +300,24 @@ def test_float32_atan2_matches_numpy_with_the_exact_gradient():
     assert jax.grad(safe_atan2, argnums=(0, 1))(jnp.float32(0), jnp.float32(0)) == (0, 0)
 
 
+def _momenta(linear, angular):
+    """A `Momentum` of the given momenta alone (the distances read no centre of mass)."""
+    return jaxmotion.Momentum(linear=jnp.asarray(linear), angular=jnp.asarray(angular))
+
+
 def test_momentum_distance_raw_and_heading_invariant(clips):
     (a, pa, la), (b, pb, lb) = clips
-    lin, ang = jaxmotion.momentum_distance(pa, pb, la, lb, dtype=jnp.float64)
+    lin, ang = jaxmotion.momentum_distance(_momenta(pa, la), _momenta(pb, lb), dtype=jnp.float64)
     ref_lin = np.array([[np.linalg.norm(x - y) for y in pb] for x in pa])
     ref_ang = np.array([[np.linalg.norm(x - y) for y in lb] for x in la])
     assert np.allclose(lin, ref_lin, rtol=1e-12) and np.allclose(ang, ref_ang, rtol=1e-12)
-    lin32, _ = jaxmotion.momentum_distance(pa, pb, la, lb)
+    lin32, _ = jaxmotion.momentum_distance(_momenta(pa, la), _momenta(pb, lb))
     assert lin32.dtype == jnp.float32 and np.max(np.abs(lin32 - ref_lin)) < 1e-5 * np.median(ref_lin)
 
     _, alignment = jaxmotion.point_cloud_distance(a, b, window=K, return_alignment=True, dtype=jnp.float64)
     offset = K // 2
     lin, ang = jaxmotion.momentum_distance(
-        pa, pb, la, lb, alignment=alignment, offset=offset, dtype=jnp.float64
+        _momenta(pa, la), _momenta(pb, lb), alignment=alignment, offset=offset, dtype=jnp.float64
     )
     theta = np.asarray(alignment.theta)
     for i, j in [(0, 0), (3, 40), (45, 12), (20, 20)]:
@@ -327,16 +332,22 @@ def test_momentum_distance_raw_and_heading_invariant(clips):
         a, a @ turn.T, window=K, return_alignment=True, dtype=jnp.float64
     )
     lin, ang = jaxmotion.momentum_distance(
-        pa, pa @ turn.T, la, la @ turn.T, alignment=self_turned, offset=offset, dtype=jnp.float64
+        _momenta(pa, la),
+        _momenta(pa @ turn.T, la @ turn.T),
+        alignment=self_turned,
+        offset=offset,
+        dtype=jnp.float64,
     )
-    raw, _ = jaxmotion.momentum_distance(pa, pa @ turn.T, la, la @ turn.T, dtype=jnp.float64)
+    raw, _ = jaxmotion.momentum_distance(
+        _momenta(pa, la), _momenta(pa @ turn.T, la @ turn.T), dtype=jnp.float64
+    )
     assert np.max(np.abs(np.diag(lin))) < 1e-9 * np.median(raw) and np.max(
         np.abs(np.diag(ang))
     ) < 1e-9 * np.median(raw)
     assert np.min(np.diag(np.asarray(raw))) > 0.1 * np.median(raw)
-    g = jax.grad(lambda p: jnp.sum(jaxmotion.momentum_distance(p, p, p, p, dtype=jnp.float64)[0]))(
-        jnp.asarray(pa)
-    )
+    g = jax.grad(
+        lambda p: jnp.sum(jaxmotion.momentum_distance(_momenta(p, p), _momenta(p, p), dtype=jnp.float64)[0])
+    )(jnp.asarray(pa))
     assert np.all(np.isfinite(g))
 
 
@@ -359,9 +370,11 @@ def test_bad_input_names_the_parameter(clips):
     with pytest.raises(ValueError, match="per_row"):
         jaxmotion.point_cloud_candidates(a, window=K, per_row=0)
     with pytest.raises(ValueError, match="offset"):
-        jaxmotion.momentum_distance(pa, pa, la, la, alignment=jnp.zeros((50, 50)), offset=10)
-    with pytest.raises(ValueError, match="la"):
-        jaxmotion.momentum_distance(pa, pa, la[:4], la)
+        jaxmotion.momentum_distance(
+            _momenta(pa, la), _momenta(pa, la), alignment=jnp.zeros((50, 50)), offset=10
+        )
+    with pytest.raises(ValueError, match="a.angular"):
+        jaxmotion.momentum_distance(_momenta(pa, la[:4]), _momenta(pa, la))
 
 
 SHARDED = """
@@ -382,8 +395,9 @@ one = jaxmotion.point_cloud_candidates(a, window=5, per_row=4, exclude=3, tile=(
 four = jaxmotion.point_cloud_candidates(a, window=5, per_row=4, exclude=3, tile=(6, 11), dtype=jnp.float64, mesh=mesh)
 report["candidates_index"] = bool(jnp.all(one.index == four.index))
 report["candidates_distance"] = float(jnp.max(jnp.where(one.index >= 0, jnp.abs(one.distance - four.distance), 0)))
-one = jaxmotion.momentum_distance(pa, pa[::-1], la, la[::-1], dtype=jnp.float64)
-four = jaxmotion.momentum_distance(pa, pa[::-1], la, la[::-1], dtype=jnp.float64, mesh=mesh)
+M = lambda p, l: jaxmotion.Momentum(linear=p, angular=l)
+one = jaxmotion.momentum_distance(M(pa, la), M(pa[::-1], la[::-1]), dtype=jnp.float64)
+four = jaxmotion.momentum_distance(M(pa, la), M(pa[::-1], la[::-1]), dtype=jnp.float64, mesh=mesh)
 report["momentum"] = max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(one, four))
 grad = lambda m: jax.grad(lambda v: jnp.sum(jaxmotion.point_cloud_distance(a, b, window=5, joint_weights=v, dtype=jnp.float64, mesh=m)))(jnp.ones(a.shape[1]))
 report["grad"] = float(jnp.max(jnp.abs(grad(None) - grad(mesh))))

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import jaxmotion
-from jaxmotion import _fitting as fitting
+from jaxmotion import fitting
 
 WINDOW = 4
 
@@ -80,9 +80,7 @@ def test_point_cloud_kernels_match_kovar_closed_form():
         point_cloud=zeros,
         linear=jnp.full((w, w), 2.0),
         angular=jnp.full((w, w), 3.0),
-        theta=zeros,
-        x0=zeros,
-        z0=zeros,
+        alignment=jaxmotion.Alignment(zeros, zeros, zeros),
         clip=jnp.zeros(w, int),
         start=problem.start,
         clip_frames=(problem.positions.shape[0],),
@@ -328,9 +326,7 @@ def test_candidate_costs_on_a_real_clip_match_a_numpy_blend(cmu_dir):
         point_cloud=zeros,
         linear=zeros,
         angular=zeros,
-        theta=jnp.asarray(theta),
-        x0=jnp.asarray(x0),
-        z0=jnp.asarray(z0),
+        alignment=jaxmotion.Alignment(jnp.asarray(theta), jnp.asarray(x0), jnp.asarray(z0)),
         clip=jnp.zeros(w, int),
         start=jnp.arange(w),
         clip_frames=(frames,),
@@ -422,9 +418,7 @@ def test_top_transitions_is_kovars_rule_at_a_count():
         point_cloud=zeros,
         linear=zeros,
         angular=zeros,
-        theta=zeros,
-        x0=zeros,
-        z0=zeros,
+        alignment=jaxmotion.Alignment(zeros, zeros, zeros),
         clip=jnp.asarray(clip),
         start=jnp.asarray(start),
         clip_frames=frames,

@@ -65,7 +65,9 @@ def test_forward_kinematics_matches_numpy_loop_and_vmaps(cmu_dir, bandai_dir):
 def test_clips_in_one_frame_bucket_share_a_compilation_and_match_the_numpy_loop_at_every_frame(
     cmu_dir, bandai_dir
 ):
-    from jaxmotion._kinematics import _forward_kinematics, _frame_bucket, _resample
+    from jaxmotion._clips import _resample
+    from jaxmotion._kinematics import _forward_kinematics
+    from jaxmotion._misc import frame_bucket as _frame_bucket
 
     # Powers of two from 64 up, by an independent formula; 70 and 101 frames are both padded to 128.
     for n in (1, 63, 64, 65, 70, 101, 128, 129, 580):

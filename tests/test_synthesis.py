@@ -69,8 +69,12 @@ def test_synthesised_bvh_loads_back_and_blends_are_smooth(setup, tmp_path):
             [c * p[..., 0] + s * p[..., 2] + x0, p[..., 1], -s * p[..., 0] + c * p[..., 2] + z0], -1
         )
 
+    # The floor motions as (theta, x0, z0) rows.
+    transform_a, transform_b = (
+        np.stack([t.theta, t.x0, t.z0], -1) for t in (out.transform_a, out.transform_b)
+    )
     plain = ~out.blended
-    assert np.max(np.abs(ours[plain] - moved(out.source_a[plain], out.transform_a[plain]))) < 1e-9
+    assert np.max(np.abs(ours[plain] - moved(out.source_a[plain], transform_a[plain]))) < 1e-9
 
     # The stated bound, from writing a blended frame as alpha A' + (1 - alpha) B' (A', B' the aligned source
     # windows): from one output frame to the next a joint moves by at most the larger of its own steps in A'
@@ -85,8 +89,8 @@ def test_synthesised_bvh_loads_back_and_blends_are_smooth(setup, tmp_path):
         if s + WINDOW >= ours.shape[0]:
             continue
         e, j = out.source_a[s], out.source_b[s]
-        a_win = moved(np.arange(e - 1, e + WINDOW), np.repeat(out.transform_a[s][None], WINDOW + 1, 0))
-        b_win = moved(np.arange(j - 1, j + WINDOW + 1), np.repeat(out.transform_b[s][None], WINDOW + 2, 0))
+        a_win = moved(np.arange(e - 1, e + WINDOW), np.repeat(transform_a[s][None], WINDOW + 1, 0))
+        b_win = moved(np.arange(j - 1, j + WINDOW + 1), np.repeat(transform_b[s][None], WINDOW + 2, 0))
         # The B frame before j may lie in another clip; it only enters with weight 0, so use j itself.
         b_win[0] = b_win[1]
         step_a = np.linalg.norm(

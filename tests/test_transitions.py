@@ -178,9 +178,9 @@ def test_transition_database_against_per_pair_loop(cmu_dir, heading_invariant):
             block = np.s_[offsets[a] : offsets[a + 1], offsets[b] : offsets[b + 1]]
             # Squared: the root turns rounding at a zero diagonal (1e-17 m²) into 1e-8 m.
             np.testing.assert_allclose(db.point_cloud[block] ** 2, d, rtol=1e-10, atol=1e-14)
-            np.testing.assert_allclose(db.theta[block], theta, atol=1e-10)
-            np.testing.assert_allclose(db.x0[block], x0, atol=1e-10)
-            np.testing.assert_allclose(db.z0[block], z0, atol=1e-10)
+            np.testing.assert_allclose(db.alignment.theta[block], theta, atol=1e-10)
+            np.testing.assert_allclose(db.alignment.x0[block], x0, atol=1e-10)
+            np.testing.assert_allclose(db.alignment.z0[block], z0, atol=1e-10)
             for got, va, vb in ((db.linear, la, lb), (db.angular, ma, mb)):
                 ua, ub = va[k // 2 : k // 2 + windows[a]], vb[k // 2 : k // 2 + windows[b]]
                 t = theta if heading_invariant else np.zeros_like(theta)
