@@ -59,6 +59,10 @@ def load(
     return motion
 
 
+# A root whose translation (metres) and rotation (matrix entries) vary by less than this is static.
+_STATIC_TOLERANCE = 1e-9
+
+
 def _root_is_static(motion: Motion) -> bool:
     skeleton = motion.skeleton
     if len(skeleton.children(0)) != 1 or 0 in skeleton.end_site_parents:
@@ -66,4 +70,4 @@ def _root_is_static(motion: Motion) -> bool:
     translation = np.asarray(motion.root_translation)
     moves = np.max(np.abs(translation - translation[:1]))
     turns = np.max(np.abs(np.asarray(motion.rotations)[:, 0] - np.eye(3)))
-    return bool(moves < 1e-9) and bool(turns < 1e-9)
+    return bool(moves < _STATIC_TOLERANCE) and bool(turns < _STATIC_TOLERANCE)

@@ -10,6 +10,10 @@ _AXES = {"X": 0, "Y": 1, "Z": 2}
 
 # Below this squared norm a rotation vector or quaternion axis is treated as zero (series branch).
 _TINY = 1e-24
+# Floor of the discarded branches of Shepperd's method (the chosen one's leading term is at least 1).
+_LEADING_FLOOR = 1e-12
+# Quaternions closer than this in 1 - |q0 . q1| are slerped as normalised linear interpolation.
+_NEAR_QUATERNION = 1e-9
 
 
 def axis_rotation(axis: str, angle: Float[ArrayLike, "*batch"]) -> Float[ArrayLike, "*batch 3 3"]:
@@ -122,7 +126,7 @@ def matrix_to_quaternion(matrix: Float[Array, "*batch 3 3"]) -> Float[Array, "*b
     leading = jnp.stack([1 + trace, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1)
     # The largest leading term is at least 1, so its branch never divides by a small number; the others are
     # guarded only to keep their (discarded) gradients finite.
-    scale = 0.5 / jnp.sqrt(jnp.maximum(leading, 1e-12))
+    scale = 0.5 / jnp.sqrt(jnp.maximum(leading, _LEADING_FLOOR))
     candidates = candidates * scale[..., None]
     best = jax.nn.one_hot(jnp.argmax(leading, axis=-1), 4, dtype=m.dtype)
     q = jnp.sum(candidates * best[..., None], axis=-2)
@@ -219,7 +223,7 @@ def slerp(
     q1 = jnp.where(dot[..., None] < 0, -q1, q1)
     dot = jnp.abs(dot)
     # Nearly equal quaternions: sin(θ) -> 0, where normalised linear interpolation is exact to rounding.
-    near = dot > 1 - 1e-9
+    near = dot > 1 - _NEAR_QUATERNION
     theta = jnp.arccos(jnp.where(near, 0.0, jnp.clip(dot, -1.0, 1.0)))
     sin_theta = jnp.where(near, 1.0, jnp.sin(theta))
     w0 = jnp.where(near, 1 - alpha, jnp.sin((1 - alpha) * theta) / sin_theta)

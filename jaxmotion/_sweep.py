@@ -37,6 +37,11 @@ class SweepResult(eqx.Module):
     frames_kept: Float[np.ndarray, " c"]
 
 
+# Candidate regions are cut a hair looser than the thresholds (relative): the masks then decide, in the
+# distances' own precision (float32 thresholds against float64 ones differ by about 1e-7).
+_REGION_SLACK = 1e-6
+
+
 def sweep(
     database: TransitionDatabase,
     thresholds: Thresholds,
@@ -94,8 +99,7 @@ def sweep(
             pattern, members = patterns[p], np.flatnonzero(np.all(used == patterns[p], axis=1))
             inside = allowed.copy()
             for k in np.flatnonzero(pattern):
-                # A hair looser than the thresholds: the masks decide, in the distances' own precision.
-                inside &= matrices[k] <= tau[members, k].max() * (1 + 1e-6)
+                inside &= matrices[k] <= tau[members, k].max() * (1 + _REGION_SLACK)
             rows, cols = np.nonzero(inside)
             values = neighbourhoods(database, rows, cols)
             keep = undominated(values, pattern)
@@ -112,7 +116,7 @@ def sweep(
     }
     for p, first, value, members in progress(groups):
         rows, cols, values = region(p)
-        narrow = values[:, 0, first] <= value * (1 + 1e-6)
+        narrow = values[:, 0, first] <= value * (1 + _REGION_SLACK)
         rows, cols, values = rows[narrow], cols[narrow], values[narrow]
         # Pad the entries and the batch to powers of two so that few shapes compile; padded entries are +inf,
         # never candidates.

@@ -156,3 +156,28 @@ def test_types_name_the_bad_parameter():
         jaxmotion.Motion(skeleton, jnp.zeros((4, 2, 3, 3)), jnp.zeros((3, 3)), 30.0)
     with pytest.raises(ValueError, match="frame_rate"):
         jaxmotion.Motion(skeleton, jnp.zeros((4, 2, 3, 3)), jnp.zeros((4, 3)), 0.0)
+
+
+def test_at_rate_decimates_exactly_where_resample_would_and_resamples_otherwise():
+    rng = np.random.default_rng(3)
+    skeleton = jaxmotion.Skeleton(
+        names=("a", "b"), parents=(-1, 0), offsets=jnp.asarray(rng.normal(size=(2, 3)))
+    )
+    frames = 41
+    rotations = jaxmotion.rotation_exp(jnp.asarray(rng.normal(scale=0.3, size=(frames, 2, 3))))
+    root = jnp.asarray(rng.normal(size=(frames, 3)))
+    for rate, ratio in ((120.0, 4), (30.00003, 1), (60.00006, 2)):
+        motion = jaxmotion.Motion(skeleton, rotations, root, rate)
+        ours = jaxmotion.at_rate(motion, 30.0)
+        assert ours.frame_rate == 30.0
+        # Every ratio-th frame, exactly; `resample` at the same integer ratio interpolates to the same frames.
+        np.testing.assert_array_equal(ours.rotations, np.asarray(rotations)[::ratio])
+        np.testing.assert_array_equal(ours.root_translation, np.asarray(root)[::ratio])
+        reference = jaxmotion.resample(jaxmotion.Motion(skeleton, rotations, root, 30.0 * ratio), 30.0)
+        np.testing.assert_allclose(ours.rotations, reference.rotations, atol=1e-12)
+    # 29.97 fps is not 30 fps: a genuine resampling.
+    motion = jaxmotion.Motion(skeleton, rotations, root, 29.97)
+    ours = jaxmotion.at_rate(motion, 30.0)
+    reference = jaxmotion.resample(motion, 30.0)
+    assert ours.num_frames == reference.num_frames
+    np.testing.assert_allclose(ours.root_translation, reference.root_translation, atol=1e-12)
