@@ -27,10 +27,20 @@ class Momentum(eqx.Module):
     - `com_velocity`: `(T, 3)` its velocity, m/s (`linear / total mass`), or `None` likewise.
     """
 
-    linear: Float[Array, "T 3"]
-    angular: Float[Array, "T 3"]
-    com: Float[Array, "T 3"] | None = None
-    com_velocity: Float[Array, "T 3"] | None = None
+    # Frame counts are not bound across fields here: `__check_init__` checks them, naming the field.
+    linear: Float[Array, "_T 3"]
+    angular: Float[Array, "_T 3"]
+    com: Float[Array, "_T 3"] | None = None
+    com_velocity: Float[Array, "_T 3"] | None = None
+
+    def __check_init__(self):
+        shape = jnp.shape(self.linear)
+        for name in ("angular", "com", "com_velocity"):
+            value = getattr(self, name)
+            if value is not None and jnp.shape(value) != shape:
+                raise ValueError(
+                    f"Momentum: `{name}` must have the shape {shape} of `linear`, got {jnp.shape(value)}"
+                )
 
 
 def _difference_frames(scheme: str, size: int, num_frames: Array) -> tuple[Array, Array]:

@@ -373,7 +373,7 @@ def test_bad_input_names_the_parameter(clips):
         jaxmotion.momentum_distance(
             _momenta(pa, la), _momenta(pa, la), alignment=jnp.zeros((50, 50)), offset=10
         )
-    with pytest.raises(ValueError, match="a.angular"):
+    with pytest.raises(ValueError, match="angular"):
         jaxmotion.momentum_distance(_momenta(pa, la[:4]), _momenta(pa, la))
 
 
