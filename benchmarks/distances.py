@@ -46,7 +46,7 @@ def load_walks(data, clips) -> list[np.ndarray]:
     folder = jaxmotion.mocap_dir(data) / "cmu16"
     positions = []
     for name in clips:
-        pos, _ = jaxmotion.forward_kinematics(jaxmotion.load(folder / f"{name}.amc"))
+        pos, _ = jaxmotion.forward_kinematics(jaxmotion.load(next(folder.glob(f"{name}.amc*"))))
         positions.append(np.asarray(pos, np.float32))
     return positions
 
@@ -137,7 +137,9 @@ def main(argv=None) -> None:
     p.add_argument("--quick", action="store_true", help="two clips, fewer repeats")
     p.add_argument("--huge", action="store_true", help="also the 10^5-frame candidates run (minutes)")
     p.add_argument(
-        "--data", default=None, help="motion-capture folder (default: $JAXMOTION_MOCAP or ../shared/mocap)"
+        "--data",
+        default=None,
+        help="motion-capture folder (default: $JAXMOTION_MOCAP or the sample data in jaxmotion/data)",
     )
     args = p.parse_args(argv)
     clips = CLIPS[:2] if args.quick else CLIPS

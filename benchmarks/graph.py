@@ -73,7 +73,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     data = jaxmotion.mocap_dir()
-    motions = load_clips(data / "cmu16", "*.amc", 4 if args.quick else None)
+    motions = load_clips(data / "cmu16", "*.amc*", 4 if args.quick else None)
     start = time.perf_counter()
     _, db = build_database(motions)
     db.point_cloud.block_until_ready()

@@ -71,7 +71,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     root = jaxmotion.mocap_dir()
-    paths = sorted((root / "cmu16").glob("*.amc")) + sorted((root / "bandai-walk").glob("*.bvh"))
+    paths = sorted((root / "cmu16").glob("*.amc*")) + sorted((root / "bandai-walk").glob("*.bvh*"))
     if args.quick:
         paths = paths[:2] + paths[-2:]
     stages = ("load", "forward_kinematics", "momentum", "momentum report", f"resample {RESAMPLE_RATE:g} fps")

@@ -34,7 +34,7 @@ def parser(name: str, description: str) -> argparse.ArgumentParser:
         "--data",
         type=pathlib.Path,
         default=None,
-        help="motion-capture folder (default: $JAXMOTION_MOCAP or ../shared/mocap)",
+        help="motion-capture folder (default: $JAXMOTION_MOCAP or the sample data in jaxmotion/data)",
     )
     p.add_argument("--seed", type=int, default=0, help="random seed")
     return p

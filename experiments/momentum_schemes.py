@@ -12,7 +12,7 @@ def main(argv=None):
     import matplotlib.pyplot as plt
 
     root = jaxmotion.mocap_dir(args.data)
-    paths = sorted((root / "cmu16").glob("*.amc")) + sorted((root / "bandai-walk").glob("*.bvh"))
+    paths = sorted((root / "cmu16").glob("*.amc*")) + sorted((root / "bandai-walk").glob("*.bvh*"))
     if args.quick:
         paths = [paths[0], paths[-1]]
     rows, series = [], {}

@@ -91,7 +91,7 @@ def joint_jumps(synthesis):
 def main(argv=None):
     args = _common.parse(_common.parser("synthesis_demo", __doc__.splitlines()[0]), argv)
     data = jaxmotion.mocap_dir(args.data)
-    motions = load_clips(data / "cmu16", "*.amc", 4 if args.quick else None)
+    motions = load_clips(data / "cmu16", "*.amc*", 4 if args.quick else None)
     source, db = build_database(motions)
     ranges = threshold_ranges(db, 3)
     tau = jaxmotion.Thresholds(*(float(ranges[k][1]) for k in ("point_cloud", "linear", "angular")))

@@ -327,8 +327,8 @@ def main(argv=None):
     args = _common.parse(_common.parser("threshold_study", __doc__.splitlines()[0]), argv)
     data = jaxmotion.mocap_dir(args.data)
     datasets = {
-        "cmu": (data / "cmu16", "*.amc", CMU_CLIPS_QUICK if args.quick else None),
-        "bandai": (data / "bandai-walk", "*.bvh", BANDAI_CLIPS_QUICK if args.quick else None),
+        "cmu": (data / "cmu16", "*.amc*", CMU_CLIPS_QUICK if args.quick else None),
+        "bandai": (data / "bandai-walk", "*.bvh*", BANDAI_CLIPS_QUICK if args.quick else None),
     }
     all_rows, all_claims, timings, ranges_out = [], [], [], {}
     for name, (folder, pattern, limit) in datasets.items():

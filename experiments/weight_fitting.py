@@ -188,8 +188,8 @@ def main(argv=None):
     args = _common.parse(p, argv)
     began = time.perf_counter()
     root = jaxmotion.mocap_dir(args.data)
-    cmu = sorted((root / "cmu16").glob("*.amc"))
-    bandai = sorted((root / "bandai-walk").glob("*.bvh"))
+    cmu = sorted((root / "cmu16").glob("*.amc*"))
+    bandai = sorted((root / "bandai-walk").glob("*.bvh*"))
     rng = np.random.default_rng(args.seed)
     order = rng.permutation(len(cmu))
     if args.quick:

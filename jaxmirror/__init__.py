@@ -50,3 +50,6 @@ from ._reflection import Projection as Projection
 from ._reflection import forward_project as forward_project
 from ._reflection import reflection_residual as reflection_residual
 from ._rk4 import rk4 as rk4
+
+# The distribution jax-diffphys's version; tests/test_foundation.py checks it against pyproject.toml.
+__version__ = "0.1.0"

@@ -89,3 +89,6 @@ from ._transitions import local_minima as local_minima
 from ._transitions import normalised_distance as normalised_distance
 from ._transitions import transition_database as transition_database
 from ._transitions import transition_mask as transition_mask
+
+# The distribution jax-diffphys's version; tests/test_foundation.py checks it against pyproject.toml.
+__version__ = "0.1.0"

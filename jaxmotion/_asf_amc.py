@@ -7,7 +7,7 @@ import jax
 import numpy as np
 
 from ._bvh import parse_number, read_text_lines
-from ._errors import MotionFileError
+from ._errors import MotionFileError, plain_name
 from ._kinematics import euler_to_matrix
 from ._motion import Motion, Skeleton
 
@@ -313,7 +313,7 @@ def read_amc(
     if not frames:
         raise MotionFileError(path, len(lines), "no frames")
     _check_frame(path, frames[-1], frame_lines[-1], width)
-    return _motion_from_frames(asf, frames, frame_rate, degrees, pathlib.Path(path).name)
+    return _motion_from_frames(asf, frames, frame_rate, degrees, plain_name(path))
 
 
 def _check_frame(path, frame: dict, line: int, width: dict[str, int]) -> None:

@@ -5,7 +5,7 @@ import pathlib
 import jax
 import numpy as np
 
-from ._errors import MotionFileError
+from ._errors import MotionFileError, plain_name, read_text
 from ._kinematics import euler_to_matrix, matrix_to_euler
 from ._motion import POSITION_CHANNELS, ROTATION_CHANNELS, Motion, Skeleton
 
@@ -14,12 +14,8 @@ _DEFAULT_ROTATION_ORDER = "ZXY"
 
 
 def read_text_lines(path: str | os.PathLike) -> list[str]:
-    """The lines of a text file, for the readers: any of LF, CRLF, CR; undecodable bytes become U+FFFD."""
-    try:
-        data = pathlib.Path(path).read_bytes()
-    except OSError as error:
-        raise MotionFileError(path, None, f"cannot read the file ({error.strerror or error})") from error
-    text = data.decode("utf-8", errors="replace")
+    """The lines of a text file (or its gzip), for the readers: any of LF, CRLF, CR; bad bytes become U+FFFD."""
+    text = read_text(path)
     return text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
 
 
@@ -155,7 +151,7 @@ def read_bvh(path: str | os.PathLike, *, scale: float = 0.01) -> Motion:
         end_site_offsets=jax.device_put(np.array(end_offsets, dtype=float).reshape(-1, 3) * scale),
         channels=tuple(channels),
     )
-    return _motion_from_channels(skeleton, data, frame_time, scale, pathlib.Path(path).name)
+    return _motion_from_channels(skeleton, data, frame_time, scale, plain_name(path))
 
 
 def _channel(tokens: _Tokens, joint: str) -> str:

@@ -1,4 +1,6 @@
+import gzip
 import os
+import zlib
 
 
 class MotionFileError(ValueError):
@@ -17,3 +19,29 @@ class MotionFileError(ValueError):
         self.reason = reason
         where = self.path if line is None else f"{self.path}, line {line}"
         super().__init__(f"{where}: {reason}")
+
+
+_GZIP_MAGIC = b"\x1f\x8b"
+
+
+def read_text(path: str | os.PathLike) -> str:
+    """The text of a motion-capture file, gunzipped if it is gzip (by its magic bytes, whatever its name).
+
+    The one place the readers open files. Undecodable bytes become U+FFFD; an unreadable file or a broken
+    gzip stream raises `MotionFileError` naming the file.
+    """
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+        if data[:2] == _GZIP_MAGIC:
+            data = gzip.decompress(data)
+    except (OSError, EOFError, zlib.error) as error:
+        reason = getattr(error, "strerror", None) or error
+        raise MotionFileError(path, None, f"cannot read the file ({reason})") from error
+    return data.decode("utf-8", errors="replace")
+
+
+def plain_name(path: str | os.PathLike) -> str:
+    """The file's name without a trailing `.gz`: `16_11.amc.gz` -> `16_11.amc`."""
+    name = os.path.basename(path)
+    return name[:-3] if name.lower().endswith(".gz") else name

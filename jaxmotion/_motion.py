@@ -7,6 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._errors import plain_name
+
 # BVH channel names, in the spelling the writer uses.
 POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
 ROTATION_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
@@ -161,9 +163,9 @@ def load(
 
     **Arguments:**
 
-    - `path`: a `.bvh` file, or an `.amc` file.
+    - `path`: a `.bvh` file, or an `.amc` file; either may be gzip-compressed (`16_11.amc.gz`).
     - `skeleton`: for `.amc`, the skeleton: an `.asf` path or a `Skeleton` from `read_asf`. By default the one
-        `.asf` file in the same folder (an error if there is none or several).
+        `.asf` (or `.asf.gz`) file in the same folder (an error if there is none or several).
     - `fold_static_root`: if the root joint never moves (constant translation, identity rotation) and has a
         single child, fold it into that child, so that `root_translation` is the moving pelvis. The
         Bandai-Namco BVH files have such a `joint_Root`; without folding their root speed reads as zero.
@@ -178,14 +180,14 @@ def load(
     from ._kinematics import fold_root
 
     path = pathlib.Path(path)
-    suffix = path.suffix.lower()
+    suffix = pathlib.Path(plain_name(path)).suffix.lower()  # 16_11.amc.gz reads as .amc
     if suffix == ".bvh":
         if skeleton is not None:
             raise ValueError("load: `skeleton` only applies to .amc files")
         motion = read_bvh(path, **options)
     elif suffix == ".amc":
         if skeleton is None:
-            candidates = sorted(path.parent.glob("*.asf")) + sorted(path.parent.glob("*.ASF"))
+            candidates = sorted(p for p in path.parent.iterdir() if plain_name(p).lower().endswith(".asf"))
             if len(candidates) != 1:
                 raise ValueError(
                     f"load: {path} needs its skeleton; found {len(candidates)} .asf files beside it "

@@ -1,5 +1,3 @@
-import os
-
 import jax
 import pytest
 
@@ -11,13 +9,8 @@ import jaxmotion  # noqa: E402
 
 @pytest.fixture(scope="session")
 def mocap_dir():
-    """The real motion-capture folder; skips (never in CI) with a message when it is absent."""
-    try:
-        return jaxmotion.mocap_dir()
-    except FileNotFoundError as error:
-        if os.environ.get("CI"):
-            raise
-        pytest.skip(str(error))
+    """The motion-capture folder: the sample data shipped in the package (or $JAXMOTION_MOCAP)."""
+    return jaxmotion.mocap_dir()
 
 
 @pytest.fixture(scope="session")

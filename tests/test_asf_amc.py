@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-from test_bvh import mutation_test, world_points
+from test_bvh import mutation_test, text_of, world_points
 
 import jaxmotion
 
-# ../shared/mocap/README.md: frames and mean horizontal root speed (m/s), measured with an independent reader.
+# jaxmotion/data/README.md: frames and mean horizontal root speed (m/s), measured with an independent reader.
 CMU_TABLE = {
     "16_11": (534, 0.96),
     "16_12": (441, 1.04),
@@ -21,10 +21,10 @@ CMU_TABLE = {
 
 
 def test_every_cmu_take_loads_with_readme_frames_speeds_rigid_bones_and_feet_on_floor(cmu_dir):
-    assert sorted(p.stem for p in cmu_dir.glob("*.amc")) == sorted(CMU_TABLE)
+    assert sorted(p.name.removesuffix(".amc.gz") for p in cmu_dir.glob("*.amc.gz")) == sorted(CMU_TABLE)
     speeds = {}
     for stem, (frames, speed) in CMU_TABLE.items():
-        motion = jaxmotion.load(cmu_dir / f"{stem}.amc")
+        motion = jaxmotion.load(cmu_dir / f"{stem}.amc.gz")
         assert motion.num_frames == frames and motion.skeleton.num_joints == 31
         assert motion.frame_rate == 120.0
         pos, points = world_points(motion)
@@ -40,12 +40,12 @@ def test_every_cmu_take_loads_with_readme_frames_speeds_rigid_bones_and_feet_on_
 
 
 def test_asf_lengths_in_metres_and_amc_rotations_against_scipy(cmu_dir):
-    skeleton = jaxmotion.read_asf(cmu_dir / "16.asf")
+    skeleton = jaxmotion.read_asf(cmu_dir / "16.asf.gz")
     # lfemur: direction 0.34202 -0.939693 0, length 7.03469 in units of 0.45 inch; ltibia starts at its end.
     femur = np.array([0.34202, -0.939693, 0.0])
     femur = femur / np.linalg.norm(femur) * 7.03469 / 0.45 * 0.0254
     np.testing.assert_allclose(skeleton.offsets[skeleton.index("ltibia")], femur, atol=1e-12)
-    motion = jaxmotion.load(cmu_dir / "16_11.amc")
+    motion = jaxmotion.load(cmu_dir / "16_11.amc.gz")
     # Frame 1 of 16_11.amc: "lfemur -18.0782 -1.58962 -24.8838" with axis 0 0 20 XYZ, dof rx ry rz;
     # "lfoot -3.64037 -2.78875" with axis -90 7.62852e-016 20 XYZ, dof rx rz. scipy lower case = extrinsic.
     c = Rotation.from_euler("xyz", [0, 0, 20], degrees=True).as_matrix()
@@ -63,7 +63,7 @@ def test_asf_lengths_in_metres_and_amc_rotations_against_scipy(cmu_dir):
 
 
 def test_amc_written_as_bvh_gives_the_same_joint_positions(cmu_dir, tmp_path):
-    motion = jaxmotion.trim(jaxmotion.load(cmu_dir / "16_21.amc"), 0, 60)
+    motion = jaxmotion.trim(jaxmotion.load(cmu_dir / "16_21.amc.gz"), 0, 60)
     again = jaxmotion.read_bvh(jaxmotion.write_bvh(tmp_path / "16_21.bvh", motion), scale=0.01)
     assert again.skeleton.names == motion.skeleton.names
     np.testing.assert_allclose(world_points(again)[1], world_points(motion)[1], atol=1e-9)
@@ -89,8 +89,8 @@ def _write_pair(tmp_path, asf_text, amc_text):
     ],
 )
 def test_bad_input_names_file_and_line(cmu_dir, tmp_path, target, old, new, marker):
-    asf_text = (cmu_dir / "16.asf").read_text()
-    amc_text = "\n".join((cmu_dir / "16_11.amc").read_text().split("\n")[:63])  # header and two frames
+    asf_text = text_of(cmu_dir / "16.asf.gz")
+    amc_text = "\n".join(text_of(cmu_dir / "16_11.amc.gz").split("\n")[:63])  # header and two frames
     texts = {"asf": asf_text, "amc": amc_text}
     assert old in texts[target]
     texts[target] = texts[target].replace(old, new, 1)
@@ -104,17 +104,17 @@ def test_bad_input_names_file_and_line(cmu_dir, tmp_path, target, old, new, mark
 
 
 def test_truncated_amc_names_the_incomplete_frame(cmu_dir, tmp_path):
-    lines = (cmu_dir / "16_11.amc").read_text().split("\n")
-    asf, amc = _write_pair(tmp_path, (cmu_dir / "16.asf").read_text(), "\n".join(lines[:50]))
+    lines = text_of(cmu_dir / "16_11.amc.gz").split("\n")
+    asf, amc = _write_pair(tmp_path, text_of(cmu_dir / "16.asf.gz"), "\n".join(lines[:50]))
     with pytest.raises(jaxmotion.MotionFileError) as info:
         jaxmotion.read_amc(amc, asf)
     assert info.value.line == lines.index("2") + 1 and "no values for" in str(info.value)
 
 
 def test_mutated_real_amc_and_asf_raise_only_motion_file_error(cmu_dir, tmp_path):
-    asf = cmu_dir / "16.asf"
+    asf = cmu_dir / "16.asf.gz"
     short = tmp_path / "short.amc"
-    short.write_text("\n".join((cmu_dir / "16_11.amc").read_text().split("\n")[: 3 + 30 * 8]) + "\n")
+    short.write_text("\n".join(text_of(cmu_dir / "16_11.amc.gz").split("\n")[: 3 + 30 * 8]) + "\n")
     assert jaxmotion.read_amc(short, asf).num_frames == 8
     mutation_test(lambda path: jaxmotion.read_amc(path, asf), short, ".amc", examples=40)
     mutation_test(lambda path: jaxmotion.read_amc(short, path), asf, ".asf", examples=40, also_named=[short])

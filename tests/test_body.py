@@ -12,9 +12,9 @@ PUBLISHED |= {"forearm": 1.87, "hand": 0.65, "thigh": 10.50, "shank": 4.75, "foo
 @pytest.mark.parametrize("mass", [75.0, 61.5])
 def test_masses_follow_plagenhoef_and_sum_to_the_body(cmu_dir, bandai_dir, mass):
     skeletons = [
-        jaxmotion.read_asf(cmu_dir / "16.asf"),
-        jaxmotion.read_bvh(bandai_dir / "walk_happy_002.bvh").skeleton,
-        jaxmotion.load(bandai_dir / "walk_happy_002.bvh").skeleton,
+        jaxmotion.read_asf(cmu_dir / "16.asf.gz"),
+        jaxmotion.read_bvh(bandai_dir / "walk_happy_002.bvh.gz").skeleton,
+        jaxmotion.load(bandai_dir / "walk_happy_002.bvh.gz").skeleton,
     ]
     total_percent = PUBLISHED["head"] + PUBLISHED["thorax"] + PUBLISHED["abdomen"] + PUBLISHED["pelvis"]
     total_percent += 2 * sum(
@@ -34,7 +34,7 @@ def test_masses_follow_plagenhoef_and_sum_to_the_body(cmu_dir, bandai_dir, mass)
 
 
 def test_cylinder_inertia_against_rotated_diagonal(cmu_dir):
-    body = jaxmotion.body_model(jaxmotion.read_asf(cmu_dir / "16.asf"))
+    body = jaxmotion.body_model(jaxmotion.read_asf(cmu_dir / "16.asf.gz"))
     inertias = np.asarray(body.inertias())
     for b in np.flatnonzero(np.asarray(body.mass) > 0):
         m, r = float(body.mass[b]), float(body.radius[b])
@@ -49,7 +49,7 @@ def test_cylinder_inertia_against_rotated_diagonal(cmu_dir):
 
 
 def test_unknown_skeleton_and_bad_mass_are_refused(bandai_dir):
-    skeleton = jaxmotion.load(bandai_dir / "walk_happy_002.bvh").skeleton
+    skeleton = jaxmotion.load(bandai_dir / "walk_happy_002.bvh.gz").skeleton
     with pytest.raises(ValueError, match="mass"):
         jaxmotion.body_model(skeleton, mass=-1.0)
     with pytest.raises(ValueError, match="no entry"):

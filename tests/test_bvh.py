@@ -1,3 +1,4 @@
+import gzip
 import pathlib
 import tempfile
 
@@ -9,9 +10,9 @@ from scipy.spatial.transform import Rotation
 
 import jaxmotion
 
-# From ../shared/mocap/README.md (measured there with an independent reader).
+# From jaxmotion/data/README.md (measured there with an independent reader).
 BANDAI_SPEED_RANGE = (0.91, 1.89)
-BANDAI_SPEED_EXTREMES = {"walk_feminine_001.bvh": 0.91, "walk_angry_001.bvh": 1.89}
+BANDAI_SPEED_EXTREMES = {"walk_feminine_001.bvh.gz": 0.91, "walk_angry_001.bvh.gz": 1.89}
 
 
 def numpy_fk(parents, rotations, translations):
@@ -47,7 +48,7 @@ def world_points(motion):
 
 
 def test_every_bandai_file_loads_with_rigid_bones_feet_on_floor_and_readme_speeds(bandai_dir):
-    files = sorted(bandai_dir.glob("*.bvh"))
+    files = sorted(bandai_dir.glob("*.bvh.gz"))
     assert len(files) == 16
     speeds = {}
     for path in files:
@@ -76,7 +77,7 @@ def test_every_bandai_file_loads_with_rigid_bones_feet_on_floor_and_readme_speed
 
 def test_write_then_read_gives_the_same_motion(bandai_dir, tmp_path):
     for fold in (False, True):
-        motion = jaxmotion.load(bandai_dir / "walk_happy_002.bvh", fold_static_root=fold)
+        motion = jaxmotion.load(bandai_dir / "walk_happy_002.bvh.gz", fold_static_root=fold)
         again = jaxmotion.read_bvh(jaxmotion.write_bvh(tmp_path / "out.bvh", motion))
         assert again.skeleton.names == motion.skeleton.names
         assert again.skeleton.parents == motion.skeleton.parents
@@ -205,10 +206,18 @@ def _mutations(text: str):
     )
 
 
+def text_of(path: pathlib.Path) -> str:
+    """A file's text, gunzipped by the standard library (not our reader) when it is a shipped `.gz` clip."""
+    if path.suffix != ".gz":
+        return path.read_text()
+    with gzip.open(path, "rt", encoding="utf-8") as f:
+        return f.read()
+
+
 def mutation_test(read, original: pathlib.Path, suffix: str, examples: int, also_named=()):
     """Mutate a real file; the reader must either succeed or raise MotionFileError (naming the mutated file,
     or one of `also_named`: an AMC that no longer fits its mutated skeleton), nothing else."""
-    text = original.read_text()
+    text = text_of(original)
     folder = pathlib.Path(tempfile.mkdtemp())
 
     @hypothesis.settings(max_examples=examples, deadline=None, derandomize=True, database=None)
@@ -225,8 +234,8 @@ def mutation_test(read, original: pathlib.Path, suffix: str, examples: int, also
 
 
 def test_mutated_real_bvh_raises_only_motion_file_error(bandai_dir):
-    source = bandai_dir / "walk_happy_002.bvh"
-    lines = source.read_text().split("\n")
+    source = bandai_dir / "walk_happy_002.bvh.gz"
+    lines = text_of(source).split("\n")
     # A short real file (hierarchy and 20 frames) keeps each example fast.
     header = next(n for n, line in enumerate(lines) if line.startswith("Frame Time"))
     short = "\n".join(lines[: header + 1] + lines[header + 1 : header + 21]).replace(

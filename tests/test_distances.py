@@ -25,7 +25,7 @@ def clips(cmu_dir):
     """Two real CMU walks (16_11 at 0.96 m/s, 16_21 at 1.70 m/s): 55 frames each at 30 fps, with momenta."""
     out = []
     for name in ("16_11", "16_21"):
-        motion = jaxmotion.trim(jaxmotion.load(cmu_dir / f"{name}.amc"), 0, 220)
+        motion = jaxmotion.trim(jaxmotion.load(cmu_dir / f"{name}.amc.gz"), 0, 220)
         positions, _ = jaxmotion.forward_kinematics(motion)
         body = jaxmotion.momentum(motion, jaxmotion.body_model(motion.skeleton))
         out.append(tuple(np.asarray(x)[::4] for x in (positions, body.linear, body.angular)))

@@ -309,7 +309,7 @@ def numpy_forward_kinematics(parents, offsets, rotations, root):
 def test_candidate_costs_on_a_real_clip_match_a_numpy_blend(cmu_dir):
     from scipy.spatial.transform import Rotation, Slerp
 
-    motion = jaxmotion.load(cmu_dir / "16_15.amc")
+    motion = jaxmotion.load(cmu_dir / "16_15.amc.gz")
     # 30 fps (every 4th frame), first 60 frames: a short real walk.
     motion = jaxmotion.Motion(
         motion.skeleton, motion.rotations[:240:4], motion.root_translation[:240:4], 30.0

@@ -49,7 +49,10 @@ def test_rotation_log_exp_quaternion_against_scipy_and_finite_gradient_at_identi
 
 
 def test_forward_kinematics_matches_numpy_loop_and_vmaps(cmu_dir, bandai_dir):
-    for motion in (jaxmotion.load(cmu_dir / "16_12.amc"), jaxmotion.load(bandai_dir / "walk_giant_001.bvh")):
+    for motion in (
+        jaxmotion.load(cmu_dir / "16_12.amc.gz"),
+        jaxmotion.load(bandai_dir / "walk_giant_001.bvh.gz"),
+    ):
         short = jaxmotion.trim(motion, 10, 50)
         pos, ori = jaxmotion.forward_kinematics(short)
         ref_pos, ref_ori = numpy_fk(short.skeleton.parents, short.rotations, numpy_local_translations(short))
@@ -70,7 +73,10 @@ def test_clips_in_one_frame_bucket_share_a_compilation_and_match_the_numpy_loop_
     # Powers of two from 64 up, by an independent formula; 70 and 101 frames are both padded to 128.
     for n in (1, 63, 64, 65, 70, 101, 128, 129, 580):
         assert _frame_bucket(n) == max(64, 2 ** int(np.ceil(np.log2(n))))
-    for motion in (jaxmotion.load(cmu_dir / "16_31.amc"), jaxmotion.load(bandai_dir / "walk_happy_002.bvh")):
+    for motion in (
+        jaxmotion.load(cmu_dir / "16_31.amc.gz"),
+        jaxmotion.load(bandai_dir / "walk_happy_002.bvh.gz"),
+    ):
         compilations = []
         for length in (70, 101):
             clip = jaxmotion.trim(motion, 3, 3 + length)
@@ -105,7 +111,7 @@ def test_clips_in_one_frame_bucket_share_a_compilation_and_match_the_numpy_loop_
 
 
 def test_trim_and_resample(cmu_dir):
-    motion = jaxmotion.trim(jaxmotion.load(cmu_dir / "16_15.amc"), 0, 41)
+    motion = jaxmotion.trim(jaxmotion.load(cmu_dir / "16_15.amc.gz"), 0, 41)
     assert jaxmotion.trim(motion, -5).num_frames == 5
     with pytest.raises(ValueError, match="start"):
         jaxmotion.trim(motion, 30, 10)
@@ -130,7 +136,7 @@ def test_trim_and_resample(cmu_dir):
 
 
 def test_fold_root_keeps_world_poses(bandai_dir):
-    raw = jaxmotion.trim(jaxmotion.read_bvh(bandai_dir / "walk_happy_001.bvh"), 0, 30)
+    raw = jaxmotion.trim(jaxmotion.read_bvh(bandai_dir / "walk_happy_001.bvh.gz"), 0, 30)
     # Give the root a real motion, so folding has something to compose.
     spin = jnp.asarray(Rotation.from_euler("y", np.linspace(0, 1, 30)[:, None]).as_matrix())
     moved = eqx.tree_at(

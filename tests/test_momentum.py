@@ -49,7 +49,7 @@ def _rigid(motion, *, omega=None, velocity=None):
 
 @pytest.fixture(scope="module")
 def clips(cmu_dir, bandai_dir):
-    return [jaxmotion.load(cmu_dir / "16_11.amc"), jaxmotion.load(bandai_dir / "walk_angry_001.bvh")]
+    return [jaxmotion.load(cmu_dir / "16_11.amc.gz"), jaxmotion.load(bandai_dir / "walk_angry_001.bvh.gz")]
 
 
 def test_rigid_spin_gives_total_inertia_times_omega_and_no_linear_momentum(clips):

@@ -21,7 +21,7 @@ def test_ease_weights_are_kovars():
 @pytest.fixture(scope="module")
 def setup(bandai_dir):
     names = ["walk_happy_002", "walk_active_002", "walk_angry_001"]
-    motions = [jaxmotion.load(bandai_dir / f"{n}.bvh") for n in names]
+    motions = [jaxmotion.load(bandai_dir / f"{n}.bvh.gz") for n in names]
     source = jaxmotion.concatenate(motions)
     positions = np.asarray(jaxmotion.forward_kinematics(source)[0])
     offsets = np.concatenate([[0], np.cumsum([m.num_frames for m in motions])])

@@ -158,7 +158,7 @@ def test_transition_database_against_per_pair_loop(cmu_dir, heading_invariant):
     k = 5
     clips = []
     for name, first in (("16_11", 0), ("16_21", 40)):
-        motion = jaxmotion.trim(jaxmotion.load(cmu_dir / f"{name}.amc"), first, first + 100)
+        motion = jaxmotion.trim(jaxmotion.load(cmu_dir / f"{name}.amc.gz"), first, first + 100)
         positions, _ = jaxmotion.forward_kinematics(motion)
         body = jaxmotion.momentum(motion, jaxmotion.body_model(motion.skeleton))
         clips.append(tuple(np.asarray(x)[::4] for x in (positions, body.linear, body.angular)))
