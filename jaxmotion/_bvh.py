@@ -256,26 +256,28 @@ def _motion_from_channels(skeleton: Skeleton, data: np.ndarray, frame_time: floa
     )
 
 
-def _writer_layout(motion: Motion) -> tuple[tuple[str, ...], ...]:
-    """The channels each joint gets: the skeleton's own where they can represent the motion exactly (three
-    rotation axes, and position channels where the motion moves the joint)."""
+def _moving_joints(translations: np.ndarray) -> np.ndarray:
+    """Which joints' local translations vary over the clip (the root always counts as moving)."""
+    spread = np.max(np.abs(translations - translations[:1]), axis=0).max(axis=-1)
+    moving = spread > 1e-9 * np.maximum(1.0, np.abs(translations).max(axis=(0, 2)))
+    moving[0] = True
+    return moving
+
+
+def _writer_layout(motion: Motion, moving: np.ndarray) -> tuple[tuple[str, ...], ...]:
+    """The channels each joint gets: the skeleton's rotation order where it has three axes (else ZXY), and
+    position channels only on the root and on joints whose translation varies."""
     skeleton = motion.skeleton
     layout = []
     for joint in range(skeleton.num_joints):
-        stored = skeleton.channels[joint] if skeleton.channels is not None else None
-        if stored is None:
-            positions = POSITION_CHANNELS if joint == 0 or motion.joint_translations is not None else ()
+        stored = skeleton.channels[joint] if skeleton.channels is not None else ()
+        rotations = tuple(c for c in stored if c in ROTATION_CHANNELS)
+        if sorted(c[0] for c in rotations) != ["X", "Y", "Z"]:
             rotations = tuple(f"{a}rotation" for a in _DEFAULT_ROTATION_ORDER)
-        else:
-            positions = tuple(c for c in stored if c in POSITION_CHANNELS)
-            rotations = tuple(c for c in stored if c in ROTATION_CHANNELS)
-            needs_positions = joint == 0 or motion.joint_translations is not None
-            if sorted(c[0] for c in rotations) == ["X", "Y", "Z"] and (positions or not needs_positions):
-                layout.append(stored)
-                continue
-            positions = positions or (POSITION_CHANNELS if needs_positions else ())
-            rotations = tuple(f"{a}rotation" for a in _DEFAULT_ROTATION_ORDER)
-        layout.append(positions + rotations)
+        positions = tuple(c for c in stored if c in POSITION_CHANNELS)
+        if len(positions) != 3:
+            positions = POSITION_CHANNELS
+        layout.append((positions if moving[joint] else ()) + rotations)
     return tuple(layout)
 
 
@@ -284,8 +286,11 @@ def write_bvh(
 ) -> pathlib.Path:
     """Write a `Motion` as BVH.
 
-    The channel layout is the skeleton's own (kept from a BVH file) where it holds three rotation axes;
-    otherwise `Xposition Yposition Zposition` on the root and `Zrotation Xrotation Yrotation` on every joint.
+    Every joint gets three rotation channels, in the skeleton's own order (kept from a BVH file) where it has
+    one, else `Zrotation Xrotation Yrotation`. Position channels go on the root, and on any other joint only if
+    its translation varies over the clip; a joint with position channels gets a zero OFFSET. Readers differ
+    on position channels: some add them to the OFFSET (fairmotion), some replace it (this package); with a
+    zero OFFSET both read the same positions. A joint without them has its constant translation as OFFSET.
 
     **Arguments:**
 
@@ -301,9 +306,12 @@ def write_bvh(
     if not (math.isfinite(scale) and scale > 0):
         raise ValueError(f"write_bvh: `scale` must be positive, got {scale}")
     skeleton = motion.skeleton
-    layout = _writer_layout(motion)
+    # On host arrays: eager JAX would compile the assembly anew for every clip length.
+    translations = jax.tree_util.tree_map(np.asarray, motion).local_translations() / scale
+    moving = _moving_joints(translations)
+    layout = _writer_layout(motion, moving)
     fmt = f"%.{digits}g"
-    offsets = np.asarray(skeleton.offsets) / scale
+    offsets = np.where(moving[:, None], 0.0, translations[0])
     ends = {}
     for parent, offset in zip(
         skeleton.end_site_parents, np.asarray(skeleton.end_site_offsets) / scale, strict=False
@@ -328,8 +336,6 @@ def write_bvh(
         out.append(f"{pad}}}")
 
     write_joint(0, 0)
-    # On host arrays: eager JAX would compile the assembly anew for every clip length.
-    translations = jax.tree_util.tree_map(np.asarray, motion).local_translations() / scale
     rotations = np.asarray(motion.rotations)
     columns = []
     for joint in _hierarchy_order(skeleton):

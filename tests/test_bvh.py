@@ -81,14 +81,103 @@ def test_write_then_read_gives_the_same_motion(bandai_dir, tmp_path):
         again = jaxmotion.read_bvh(jaxmotion.write_bvh(tmp_path / "out.bvh", motion))
         assert again.skeleton.names == motion.skeleton.names
         assert again.skeleton.parents == motion.skeleton.parents
-        assert again.skeleton.channels == motion.skeleton.channels
+        # The rotation order is kept. The clip moves no joint but the pelvis (joint_Root stays put), so the
+        # root and the pelvis have position channels, the others none.
+        rotation_orders = lambda m: [
+            tuple(c for c in ch if c.endswith("rotation")) for ch in m.skeleton.channels
+        ]
+        assert rotation_orders(again) == rotation_orders(motion)
+        moving = [any(c.endswith("position") for c in ch) for ch in again.skeleton.channels]
+        assert moving == [True] + [not fold] + [False] * (motion.skeleton.num_joints - 2)
         assert again.frame_rate == pytest.approx(motion.frame_rate, rel=1e-12)
-        np.testing.assert_allclose(again.skeleton.offsets, motion.skeleton.offsets, atol=1e-12)
+        still = ~np.array(moving)
+        np.testing.assert_allclose(again.skeleton.offsets[~still], 0.0, atol=1e-15)
+        np.testing.assert_allclose(
+            again.skeleton.offsets[still], motion.local_translations()[0, still], atol=1e-12
+        )
         np.testing.assert_allclose(
             again.skeleton.end_site_offsets, motion.skeleton.end_site_offsets, atol=1e-12
         )
         np.testing.assert_allclose(again.rotations, motion.rotations, atol=1e-9)
         np.testing.assert_allclose(again.local_translations(), motion.local_translations(), atol=1e-12)
+
+
+def _elementary(axis: str, degrees: np.ndarray) -> np.ndarray:
+    """(T, 3, 3) rotations about one axis by the given angles."""
+    a = np.deg2rad(degrees)
+    c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
+    rows = {
+        "X": [[o, z, z], [z, c, -s], [z, s, c]],
+        "Y": [[c, z, s], [z, o, z], [-s, z, c]],
+        "Z": [[c, -s, z], [s, c, z], [z, z, o]],
+    }[axis]
+    return np.moveaxis(np.array(rows), (0, 1), (-2, -1))
+
+
+def _independent_bvh_positions(text: str, *, add_positions_to_offset: bool) -> tuple[list[str], np.ndarray]:
+    """World joint positions (T, J, 3) in file units from a minimal BVH reader of its own: position channels
+    either added to the OFFSET (fairmotion's reading) or replacing it (the other common reading)."""
+    head, _, motion = text.partition("MOTION")
+    tokens = head.split()
+    names, parents, offsets, channels, stack, i = [], [], [], [], [], 0
+    while i < len(tokens):
+        tok = tokens[i]
+        if tok in ("ROOT", "JOINT"):
+            names.append(tokens[i + 1])
+            parents.append(stack[-1] if stack else -1)
+            stack.append(len(names) - 1)
+            offsets.append(np.array(tokens[i + 4 : i + 7], dtype=float))
+            assert tokens[i + 2] == "{" and tokens[i + 3] == "OFFSET" and tokens[i + 7] == "CHANNELS"
+            count = int(tokens[i + 8])
+            channels.append(tokens[i + 9 : i + 9 + count])
+            i += 9 + count
+        elif tok == "End":
+            stack.append(None)  # its closing brace pops it
+            i += 7  # End Site { OFFSET x y z
+        elif tok == "}":
+            stack.pop()
+            i += 1
+        else:
+            i += 1
+    lines = [line.split() for line in motion.strip().split("\n")[2:]]
+    data = np.array(lines, dtype=float)
+    frames, column = data.shape[0], 0
+    world_pos, world_rot = [], []
+    for joint, layout in enumerate(channels):
+        local = np.broadcast_to(offsets[joint], (frames, 3)).copy()
+        rot = np.broadcast_to(np.eye(3), (frames, 3, 3)).copy()
+        for channel in layout:
+            values = data[:, column]
+            column += 1
+            axis = "XYZ".index(channel[0])
+            if channel.endswith("position"):
+                local[:, axis] = local[:, axis] + values if add_positions_to_offset else values
+            else:
+                rot = rot @ _elementary(channel[0], values)
+        if parents[joint] < 0:
+            world_pos.append(local)
+            world_rot.append(rot)
+        else:
+            p = parents[joint]
+            world_pos.append(world_pos[p] + np.einsum("tij,tj->ti", world_rot[p], local))
+            world_rot.append(world_rot[p] @ rot)
+    assert column == data.shape[1]
+    return names, np.stack(world_pos, axis=1)
+
+
+def test_written_bandai_bvh_reads_the_same_whether_positions_add_to_or_replace_the_offset(
+    bandai_dir, tmp_path
+):
+    for motion in (
+        jaxmotion.trim(jaxmotion.read_bvh(bandai_dir / "walk_angry_001.bvh.gz"), 0, 40),  # static joint_Root
+        jaxmotion.trim(jaxmotion.load(bandai_dir / "walk_angry_001.bvh.gz"), 0, 40),  # folded: pelvis is root
+    ):
+        ours = np.asarray(jaxmotion.forward_kinematics(motion)[0])
+        text = jaxmotion.write_bvh(tmp_path / "angry.bvh", motion).read_text()
+        for add in (True, False):
+            names, positions = _independent_bvh_positions(text, add_positions_to_offset=add)
+            assert tuple(names) == motion.skeleton.names
+            np.testing.assert_allclose(positions * 0.01, ours, atol=1e-6)
 
 
 SYNTHETIC = (
@@ -139,17 +228,15 @@ def test_channel_orders_counts_positions_crlf_and_tabs_against_scipy(tmp_path):
         np.testing.assert_allclose(ori[f, 1], r_root @ r_spine, atol=1e-12)
     # The written file keeps the layout and reads back to the same poses.
     again = jaxmotion.read_bvh(jaxmotion.write_bvh(tmp_path / "again.bvh", motion))
-    # One rotation channel cannot hold every rotation, so that joint is written with three (and, as the
-    # clip animates joint translations, with position channels).
-    assert again.skeleton.channels[:2] == motion.skeleton.channels[:2]
-    assert again.skeleton.channels[2] == (
-        "Xposition",
-        "Yposition",
-        "Zposition",
-        "Zrotation",
-        "Xrotation",
-        "Yrotation",
+    # The root keeps its layout. The spine's translation varies, so it gets all three position channels (and
+    # a zero OFFSET); one rotation channel cannot hold every rotation, so the still leg gets three, no position.
+    assert again.skeleton.channels[0] == motion.skeleton.channels[0]
+    assert again.skeleton.channels[1:] == (
+        ("Xposition", "Yposition", "Zposition", "Yrotation", "Xrotation", "Zrotation"),
+        ("Zrotation", "Xrotation", "Yrotation"),
     )
+    np.testing.assert_allclose(again.skeleton.offsets[:2], 0.0, atol=1e-15)
+    np.testing.assert_allclose(again.skeleton.offsets[2], [0.0, -0.2, 0.0], atol=1e-15)
     np.testing.assert_allclose(
         jaxmotion.forward_kinematics(again)[0], jaxmotion.forward_kinematics(motion)[0], atol=1e-12
     )
