@@ -21,7 +21,7 @@ RESULTS_ROOT = pathlib.Path(__file__).resolve().parent.parent / "results"
 
 
 def parser(name: str, description: str) -> argparse.ArgumentParser:
-    """The common command line of every experiment: `--out`, `--quick`, `--data`, `--seed`."""
+    """The common command line of every experiment: `--out`, `--quick` or `--full`, `--data`, `--seed`."""
     p = argparse.ArgumentParser(prog=f"python -m experiments.{name}", description=description)
     p.add_argument(
         "--out",
@@ -29,7 +29,11 @@ def parser(name: str, description: str) -> argparse.ArgumentParser:
         default=RESULTS_ROOT / name,
         help=f"folder for figures and tables (default: results/{name})",
     )
-    p.add_argument("--quick", action="store_true", help="a reduced run, for smoke tests")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="a reduced run, for smoke tests")
+    size.add_argument(
+        "--full", action="store_true", help="the paper-grade size (slower; see README for times)"
+    )
     p.add_argument(
         "--data",
         type=pathlib.Path,
@@ -83,6 +87,27 @@ def savefig(fig, path: pathlib.Path) -> pathlib.Path:
 
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
+    return path
+
+
+def markdown_table(rows: Sequence[dict], digits: int = 3) -> str:
+    """A list of flat dicts as a Markdown table, columns in the order of the first row; floats rounded."""
+    cell = lambda v: f"{v:.{digits}g}" if isinstance(v, float) else str(v)
+    header = list(rows[0])
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    lines += ["| " + " | ".join(cell(r[k]) for k in header) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_summary(out: pathlib.Path, title: str, sections: Sequence[str]) -> pathlib.Path:
+    """Write the study's `summary.md`: a `## title` section, then the given Markdown blocks.
+
+    The contract `python -m experiments` relies on to build `results/README.md`: links and images are
+    relative to the study's own folder (`![fig](fig4.png)`), and headings below the title use `###`.
+    """
+    text = f"## {title}\n\n" + "\n\n".join(block.strip() for block in sections) + "\n"
+    path = out / "summary.md"
+    path.write_text(text)
     return path
 
 

@@ -31,7 +31,17 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import jaxmirror as jm
-from experiments._common import parse, parser, progress, savefig, script, write_csv, write_json
+from experiments._common import (
+    markdown_table,
+    parse,
+    parser,
+    progress,
+    savefig,
+    script,
+    write_csv,
+    write_json,
+    write_summary,
+)
 from jaxmirror import rigs
 
 NAME = "conic_noise"
@@ -40,7 +50,11 @@ MIRRORS = ("ellipsoid", "hyperboloid")
 METHODS = ("three_point", "least_squares", "calibration")
 GOAL_SIGMA = 0.5
 GOAL_LAYOUT = (1, 200)
-TRIALS = 50
+TRIALS = 50  # --full: the paper-grade run
+# The default run: fewer trials, three noise levels and scene sizes, no verification at 10⁴–10⁵ points. The
+# goal cell's ratio to the bound then has a 95 % half-width of about ±0.4 instead of ±0.2.
+DEFAULT_TRIALS, DEFAULT_LARGE_TRIALS = 12, 3
+DEFAULT_NOISE_PX = (0.0, 0.5, 2.0)
 # Trials of the 200-point cells other than the goal's: their least squares (an SVD of an 800 × 203 Jacobian
 # per step) dominates the run time on 2 CPU cores.
 LARGE_TRIALS = 5
@@ -418,20 +432,30 @@ def _verification(goal, layout, rows, trials, seed):
 def main(argv=None):
     p = parser(NAME, __doc__)
     p.add_argument(
-        "--trials", type=int, default=None, help=f"trials per cell (default {TRIALS}, 4 with --quick)"
+        "--trials",
+        type=int,
+        default=None,
+        help=f"trials per cell (default {DEFAULT_TRIALS}, {TRIALS} with --full, 4 with --quick)",
     )
     p.add_argument(
         "--large-trials",
         type=int,
         default=None,
-        help=f"trials of the 200-point cells other than the goal's (default {LARGE_TRIALS})",
+        help=f"trials of the 200-point cells other than the goal's (default {DEFAULT_LARGE_TRIALS}, "
+        f"{LARGE_TRIALS} with --full)",
     )
     args = parse(p, argv)
-    quick = args.quick
-    trials = args.trials or (4 if quick else TRIALS)
-    large_trials = min(args.large_trials or LARGE_TRIALS, trials)
-    noise = (0.0, 0.5, 2.0) if quick else NOISE_PX
-    layouts = [(1, 3)] if quick else [(1, 3), (1, 10), (1, 50), GOAL_LAYOUT, (4, 50)]
+    quick, full = args.quick, args.full
+    trials = args.trials or (4 if quick else TRIALS if full else DEFAULT_TRIALS)
+    large_trials = min(args.large_trials or (LARGE_TRIALS if full else DEFAULT_LARGE_TRIALS), trials)
+    noise = NOISE_PX if full else DEFAULT_NOISE_PX
+    layouts = (
+        [(1, 3)]
+        if quick
+        else [(1, 3), (1, 10), (1, 50), GOAL_LAYOUT, (4, 50)]
+        if full
+        else [(1, 3), (1, 10), GOAL_LAYOUT]
+    )
     started = time.perf_counter()
 
     rows = _noise_study(layouts, noise, trials, large_trials, args.seed)
@@ -442,7 +466,7 @@ def main(argv=None):
     sweep, best = _sweep((1, 4) if quick else SWEEP_CURVES, 0 if quick else MAX_POINTS_PER_CURVE)
     write_csv(args.out / "bound_sweep.csv", sweep)
     verification = []
-    if not quick:
+    if full:
         for goal, layout in best.items():
             verification += _verification(goal, layout, sweep, VERIFY_TRIALS[goal], args.seed)
     if verification:
@@ -480,6 +504,7 @@ def main(argv=None):
         "seconds": time.perf_counter() - started,
     }
     write_json(args.out / "summary.json", summary)
+    _write_summary(args.out, summary, efficiency, verification, trials)
     for e in efficiency:
         print({k: (round(float(v), 4) if isinstance(v, float) else v) for k, v in e.items()})
     print("goal configurations (curves, points per curve):", best)
@@ -487,6 +512,53 @@ def main(argv=None):
         print({k: (round(float(val), 4) if isinstance(val, float) else val) for k, val in v.items()})
     print(f"{time.perf_counter() - started:.1f} s")
     return summary
+
+
+def _write_summary(out, summary, efficiency, verification, trials):
+    columns = (
+        "mirror",
+        "camera",
+        "method",
+        "trials",
+        "ratio_A",
+        "ratio_B",
+        "ratio_C",
+        "ratio_95pct_halfwidth",
+    )
+    columns += ("success_rate", "poorly_determined_rate", "max_steps_rate")
+    goals = "; ".join(
+        f"{goal}: {summary_goal['curves']} curves × {summary_goal['points_per_curve']} points"
+        for goal, summary_goal in summary["goal_configuration_at_0.5px"].items()
+    )
+    write_summary(
+        out,
+        "Conic mirror from scene points under pixel noise, beside the Cramér–Rao bound",
+        [
+            "The paper recovers the conic (A, B, C) from three scene points and their images by a 9×9 "
+            "system; that system is singular (C does not enter it), so its C is whatever the start gave. "
+            "The n-point least squares (`conic_from_points`) and the calibration by gradient "
+            "(`calibrate_conic`) are compared with the Cramér–Rao bound of the reprojection problem, "
+            f"{trials} trials per cell (`--full`: 50, five noise levels, five scene sizes "
+            "and calibration trials at the goal configurations).",
+            "### Efficiency: one curve of 200 points at 0.5 px\n\nThe spread of each estimate over the "
+            "trials divided by the bound (1 is efficient; `ratio_95pct_halfwidth` is the sampling error of "
+            "that ratio). The README's figures from the 50-trial run: the calibration's spread is 1.09× "
+            "(ellipsoid) and 1.03× (hyperboloid) the bound off the axis, ± 0.2.\n\n"
+            + markdown_table([{k: e[k] for k in columns if k in e} for e in efficiency]),
+            "On the axis one curve hardly constrains the conic: the bound's sd of A is hundreds of percent and "
+            "the calibration ends `poorly_determined` or at its step limit, never successful, as it should.",
+            f"### How many points for A, B, C below 0.5 % (and the surface below 1 µm)\n\nFrom the bound "
+            f"at 0.5 px, the smallest configuration for every rig: {goals}."
+            + (
+                " Calibration trials there: [verification.csv](verification.csv)."
+                if verification
+                else " (The calibration trials at those sizes run with `--full`.)"
+            ),
+            "![noise study](conic_noise.png) ![bound sweep](bound_sweep.png)",
+            "Tables: [conic_noise.csv](conic_noise.csv), [efficiency.csv](efficiency.csv), "
+            "[bound_sweep.csv](bound_sweep.csv), [summary.json](summary.json).",
+        ],
+    )
 
 
 def _plot(rows, sweep, out):

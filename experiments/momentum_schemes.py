@@ -4,7 +4,17 @@ differences, rotation logarithm) on the real walks: how far apart, per clip, wit
 import numpy as np
 
 import jaxmotion
-from experiments._common import parse, parser, progress, savefig, script, write_csv, write_json
+from experiments._common import (
+    markdown_table,
+    parse,
+    parser,
+    progress,
+    savefig,
+    script,
+    write_csv,
+    write_json,
+    write_summary,
+)
 
 
 def main(argv=None):
@@ -28,7 +38,7 @@ def main(argv=None):
         dp, dl = np.linalg.norm(p - p_r, axis=1), np.linalg.norm(big_l - big_l_r, axis=1)
         rows.append(
             {
-                "clip": path.name,
+                "clip": motion.name,
                 "frames": motion.num_frames,
                 "frame_rate": round(motion.frame_rate, 3),
                 "mean_|p|": float(np.linalg.norm(p, axis=1).mean()),
@@ -41,13 +51,14 @@ def main(argv=None):
                 "rel_dL": float(dl.mean() / np.linalg.norm(big_l, axis=1).mean()),
             }
         )
-        series[path.name] = (np.arange(motion.num_frames) / motion.frame_rate, p, p_r, big_l, big_l_r)
+        series[motion.name] = (np.arange(motion.num_frames) / motion.frame_rate, p, p_r, big_l, big_l_r)
     write_csv(args.out / "scheme_differences.csv", rows)
     summary = {
         key: float(np.median([r[key] for r in rows]))
         for key in ("rel_dp", "rel_dL", "mean_|dp|", "mean_|dL|")
     }
     write_json(args.out / "summary.json", {"median_over_clips": summary, "clips": len(rows)})
+    figures = []
     for name in list(series)[:2] + list(series)[-1:]:
         t, p, p_r, big_l, big_l_r = series[name]
         fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
@@ -62,7 +73,24 @@ def main(argv=None):
         for a in axes:
             a.legend(ncol=3, fontsize=7)
         fig.suptitle(name)
-        savefig(fig, args.out / f"{name.rsplit('.', 1)[0]}_momentum.png")
+        figures.append(savefig(fig, args.out / f"{name.rsplit('.', 1)[0]}_momentum.png").name)
+    columns = ("clip", "frames", "rel_dp", "rel_dL", "mean_|dp|", "mean_|dL|")
+    write_summary(
+        args.out,
+        "Momentum: the report's finite differences against central ones",
+        [
+            "The report computes whole-body linear and angular momentum with backward differences and "
+            "Euler-angle rates; jaxmotion's default uses central differences and the rotation logarithm. "
+            f"Over the {len(rows)} walks (CMU subject 16 and Bandai), the median relative difference is "
+            f"**{summary['rel_dp']:.1%} in linear momentum** and **{summary['rel_dL']:.1%} in angular "
+            "momentum**. The report states no figure for this; we measure it: Euler-angle rates are not "
+            "angular velocities, so the angular momentum moves most, while the linear momentum (positions "
+            "only) differs by the backward difference's lag and noise.",
+            " ".join(f"![{f}]({f})" for f in figures),
+            markdown_table([{k: r[k] for k in columns} for r in rows]),
+            "Full table: [scheme_differences.csv](scheme_differences.csv).",
+        ],
+    )
     print("median over clips:", {k: round(v, 3) for k, v in summary.items()})
     return rows
 

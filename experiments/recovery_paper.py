@@ -20,7 +20,17 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import jaxmirror as jm
-from experiments._common import parse, parser, progress, savefig, script, write_csv, write_json
+from experiments._common import (
+    markdown_table,
+    parse,
+    parser,
+    progress,
+    savefig,
+    script,
+    write_csv,
+    write_json,
+    write_summary,
+)
 from jaxmirror import rigs
 
 NAME = "recovery_paper"
@@ -196,6 +206,73 @@ def _noise_figure(rows):
     return fig
 
 
+# The paper's section 4 in words: its figures' axis values did not survive the text we have, so its claims
+# are the statements beside each figure.
+PAPER_CLAIMS = {
+    "square_ellipsoid_known_start": (
+        "Figs. 3–5",
+        "errors small for all coordinates; the curve does not close",
+    ),
+    "segment_ellipsoid_conic_start": ("Figs. 7–8", "start from three points' conic fit; errors small"),
+    "square_hyperboloid_known_start": ("Fig. 9", "also good on the hyperbolic mirror"),
+}
+
+
+def _write_summary(out, summary, n, trials):
+    rows = []
+    for key, (figures, claim) in PAPER_CLAIMS.items():
+        s = summary[key]
+        rows.append(
+            {
+                "case": key.replace("_", " "),
+                "paper": f"{figures}: {claim}",
+                "specular: max point error": s["specular"]["max_relative_error"],
+                "paper's system: max point error": s["paper"]["max_relative_error"],
+                "paper's system: max coordinate error (%)": max(s["paper"]["max_coordinate_error_percent"]),
+            }
+        )
+    closed = [
+        {
+            "system": m,
+            "result": c["result"],
+            "start depth error": c["depth_error_relative"],
+            "closing gap (m)": c["gap_m"],
+            "steps": c["steps"],
+        }
+        for m, c in summary["closed_square_ellipsoid"].items()
+        if isinstance(c, dict) and "result" in c
+    ]
+    write_summary(
+        out,
+        "Mirror recovery: Gonçalves & Araújo, section 4, with the paper's system and the corrected one",
+        [
+            f"A known scene curve seen in an ellipsoidal or hyperbolic mirror ({n} image samples per side) is "
+            "recovered point by point by integrating the paper's ODE along the image curve. The paper's "
+            "system as written (its 5×3 rows) has rank 2, so the depth along each ray is not fixed and "
+            "drifts; the corrected 'specular' system adds the law of reflection's tangency row. The paper's "
+            "figure axes did not survive the text we have, so its claims are its statements (below). Point "
+            "error: ‖x̂ − x‖ / ‖x‖, its maximum over the curve; coordinate error as in the paper's Figs. 4 "
+            "and 8, in % of each coordinate's range.",
+            markdown_table(rows),
+            "What differs and why: the paper's system reproduces its figures' picture (small errors, a "
+            "square that does not close from a known start), and the corrected "
+            "system recovers the same curves to integration accuracy. The paper attributes the gap of the "
+            "open square to the start; in its own system the rank-2 drift contributes too.",
+            "![Fig. 3](fig3_square_coordinates.png) ![Fig. 4](fig4_square_relative_error.png) "
+            "![Fig. 5](fig5_square_3d.png)",
+            "### The closed square (the paper's Fig. 6)\n\nThe start depth is found by matching the "
+            "contour's start and end from a guess 10 % off; the paper reports a closed curve.\n\n"
+            + markdown_table(closed)
+            + "\n\n![Fig. 6](fig6_closed_square.png)",
+            "### The segment from a conic start (Figs. 7–8) and the hyperboloid (Fig. 9)\n\n"
+            "![Fig. 7](fig7_segment_coordinates.png) ![Fig. 8](fig8_segment_relative_error.png) "
+            "![Fig. 9](fig9_hyperboloid_coordinates.png) ![Fig. 9b](fig9b_hyperboloid_relative_error.png)",
+            f"### Noise study (not in the paper)\n\nImage noise 0–2 px and start depth 0.1–5 % off, "
+            f"{trials} trials per cell: [noise_study.csv](noise_study.csv).\n\n![noise](noise_study.png)",
+        ],
+    )
+
+
 def main(argv=None):
     args = parse(parser(NAME, __doc__.splitlines()[0]), argv)
     n = 41 if args.quick else 201
@@ -314,6 +391,7 @@ def main(argv=None):
     savefig(_noise_figure(rows), args.out / "noise_study.png")
     summary["noise_study"] = rows
     write_json(args.out / "summary.json", summary)
+    _write_summary(args.out, summary, n, trials)
     for key in (
         "square_ellipsoid_known_start",
         "segment_ellipsoid_conic_start",

@@ -146,8 +146,41 @@ def main(argv=None):
     _common.savefig(fig, args.out / "walks_floor.png")
 
     motion = syntheses["path"].motion
-    frames = np.arange(0, motion.num_frames, 2)[: 60 if args.quick else 300]
+    # The GIF's matplotlib frames are most of this study's time: 8 s of the walk by default, 20 s with --full.
+    frames = np.arange(0, motion.num_frames, 2)[: 60 if args.quick else 300 if args.full else 120]
     stick_gif(args.out / "path_walk.gif", motion, frames, fps=15)
+    _common.write_summary(
+        args.out,
+        "Synthesis: a motion graph of the CMU walks, a random walk and a path walk",
+        [
+            f"The hybrid-metric motion graph of {len(motions)} CMU walks (pruned to its largest strongly "
+            "connected component), a seeded random walk and a walk steered along a quarter circle of 5 m "
+            "radius then a straight line, blended over each transition as Kovar et al. do and written as BVH "
+            "(`random_walk.bvh`, `path_walk.bvh`, read back by `load`). There is no paper figure to match: "
+            "the check is that blends are no rougher than the clips themselves (largest joint step per "
+            "frame inside blends against elsewhere) and how closely the root follows the path.",
+            "![motion graph](graph.png) ![root on the floor](walks_floor.png) ![path walk](path_walk.gif)",
+            _common.markdown_table(
+                [
+                    {
+                        k: r[k]
+                        for k in (
+                            "walk",
+                            "edges",
+                            "transitions",
+                            "seconds",
+                            "max_joint_step_blended_m",
+                            "max_joint_step_unblended_m",
+                            "path_deviation_rms_m",
+                        )
+                    }
+                    for r in rows
+                ]
+            ),
+            "The path walk turns right: nine of the ten CMU walks veer that way, so the graph can turn right "
+            "but hardly left, and the root strays from a tighter path. Table: [walks.csv](walks.csv).",
+        ],
+    )
     for r in rows:
         print(
             f"{r['walk']}: {r['edges']} edges ({r['transitions']} transitions), {r['seconds']:.1f} s, BVH reloads "

@@ -25,7 +25,8 @@ import jaxmotion
 from experiments import _common
 
 RATE, WINDOW = 30.0, 10
-STEPS = 10
+STEPS = 10  # the report's ten thresholds per axis (--full: 1110 graphs per dataset)
+STEPS_DEFAULT = 6  # the default run: 258 graphs per dataset, the same ranges on a coarser grid
 KEPT = 0.25
 PC_LOW, PC_HIGH, MOMENTUM_LOW, MOMENTUM_HIGH = 0.02, 0.60, 0.10, 0.90
 CMU_CLIPS_QUICK, BANDAI_CLIPS_QUICK, STEPS_QUICK = 3, 4, 4
@@ -278,12 +279,12 @@ def plot(out, name, table, ranges):
     return figures
 
 
-def study(name, motions, out, quick):
+def study(name, motions, out, steps):
     start = time.perf_counter()
     _, db = build_database(motions)
     db.point_cloud.block_until_ready()
     db_seconds = time.perf_counter() - start
-    ranges = threshold_ranges(db, STEPS_QUICK if quick else STEPS)
+    ranges = threshold_ranges(db, steps)
     rows = configurations(ranges)
     thresholds = jaxmotion.Thresholds(*(np.array([r[k] for r in rows]) for k in (1, 2, 3)))
     start = time.perf_counter()
@@ -323,6 +324,52 @@ def study(name, motions, out, quick):
     return table, ranges, timing
 
 
+def _write_summary(out, all_claims, timings, names, steps):
+    figure = lambda n, k: f"![{n} Fig. {k}]({n}_fig{k}.png)"
+    claims_table = []
+    for claim in dict.fromkeys(c["claim"] for c in all_claims):
+        row = {"claim (report Section 3.2)": claim}
+        for c in all_claims:
+            if c["claim"] == claim:
+                row["report"] = c["report"]
+                row[c["dataset"]] = round(c["ours"], 2)
+        claims_table.append(row)
+    sizes = ", ".join(f"{t['dataset']}: {t['clips']} clips, {t['frames']} frames" for t in timings)
+    _common.write_summary(
+        out,
+        "Threshold study: the report's Figures 4–10 (point cloud, momentum, hybrid)",
+        [
+            "Motion graphs built from the point-cloud, momentum and hybrid metrics over a sweep of thresholds "
+            f"({steps} per axis; the report uses 10, `--full`), on {sizes} at 30 fps. Each graph is pruned "
+            "to its largest strongly connected component; we measure its density and its average transition "
+            "distance (m). The report's claims for the hybrid metric are beside ours "
+            "(percent below the other metric; positive agrees with the report).",
+            _common.markdown_table(claims_table),
+            "### What differs and why\n\n"
+            "- *Threshold ranges.* The report's ranges are garbled in its text (its point-cloud threshold "
+            "starts at 0.003 m, its momentum ones run 10–100 and 1.5–15 in unstated units), so ours come from "
+            "the measured distance distributions (percentiles at the local minima). 'Lowest of each' and "
+            "'highest of each' depend on where a range ends, so those rows move with the ranges.\n"
+            "- *The 19 %.* In the report's Fig. 9 setting (momentum thresholds at their lowest) the hybrid "
+            "graph's average transition distance is below the point cloud's by about as much as the report "
+            "says, or more; at each metric's own lowest threshold the two nearly agree.\n"
+            "- *The 18.85 % and 70 % (density).* A pruned graph of a few nodes has a density near its maximum "
+            "(two nodes, two edges: 2), so the highest density over a sweep is set by tiny graphs; among graphs "
+            "that keep at least a quarter of the frames the hybrid is far sparser than momentum, as the "
+            "report says, but in our data it is not sparser than the point-cloud graph (the 18.85 % does not "
+            "reproduce).\n"
+            "- *The 97 %.* The hybrid's lowest average distance is well below momentum's (momentum alone does "
+            "not look at poses), by less than 97 %: the size of the gap follows the momentum thresholds' range, "
+            "which the report does not give legibly.",
+            "### Figures (CMU)\n\n" + " ".join(figure("cmu", k) for k in (4, 6, 9, 10)),
+            "### Figures (Bandai)\n\n" + " ".join(figure("bandai", k) for k in (4, 6, 9, 10)),
+            "Figures 5, 7 and 8: "
+            + ", ".join(f"[{n} Fig. {k}]({n}_fig{k}.png)" for n in names for k in (5, 7, 8))
+            + ". Tables: [claims.csv](claims.csv), [sweep.csv](sweep.csv), [timing.csv](timing.csv).",
+        ],
+    )
+
+
 def main(argv=None):
     args = _common.parse(_common.parser("threshold_study", __doc__.splitlines()[0]), argv)
     data = jaxmotion.mocap_dir(args.data)
@@ -333,7 +380,8 @@ def main(argv=None):
     all_rows, all_claims, timings, ranges_out = [], [], [], {}
     for name, (folder, pattern, limit) in datasets.items():
         motions = load_clips(folder, pattern, limit)
-        table, ranges, timing = study(name, motions, args.out, args.quick)
+        steps = STEPS_QUICK if args.quick else STEPS if args.full else STEPS_DEFAULT
+        table, ranges, timing = study(name, motions, args.out, steps)
         plot(args.out, name, table, ranges)
         all_rows += table
         timings.append(timing)
@@ -348,6 +396,7 @@ def main(argv=None):
     print(f"{'dataset':<7}  {'claim':<{width}}  {'report':>11}  {'ours':>9}")
     for c in all_claims:
         print(f"{c['dataset']:<7}  {c['claim']:<{width}}  {c['report']:>11}  {c['ours']:>9.3f}")
+    _write_summary(args.out, all_claims, timings, list(datasets), steps)
     for t in timings:
         print(
             f"{t['dataset']}: {t['clips']} clips, {t['frames']} frames, database {t['database_seconds']:.1f} s, "

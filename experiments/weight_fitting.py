@@ -332,6 +332,34 @@ def main(argv=None):
         ),
     )
     plot(args, cmu_lib, fits, curves, variants)
+    columns = (
+        "test",
+        "metric",
+        "target",
+        "transitions",
+        "cost",
+        "change_vs_uniform",
+        "change_low",
+        "change_high",
+    )
+    _common.write_summary(
+        args.out,
+        "Weight fitting: the frame metric's weights learned by gradient, tested on held-out walks",
+        [
+            f"Joint, window-frame and momentum weights of the frame metric fitted by Adam on {n_train} CMU "
+            "walks (expected transition cost of a soft selection: foot skate, excess joint acceleration, "
+            "excess momentum rates), then compared on held-out walks at exactly equal numbers of "
+            "transitions with uniform weights and with the report's hybrid (uniform point cloud gated by "
+            "its momentum thresholds). `change_vs_uniform` is the relative change of the mean held-out cost "
+            "(negative is better), with a bootstrap 95 % interval.",
+            "![weights and loss](weights_and_loss.png)",
+            _common.markdown_table([{k: r[k] for k in columns} for r in table]),
+            "The report proposes the hybrid as giving better transitions than the point cloud but measures "
+            "no transition cost; this table is where that claim is tested. The interval shows whether a "
+            "change is more than the sampling noise of the held-out transitions. Tables: "
+            "[held_out_costs.csv](held_out_costs.csv), [weights.json](weights.json).",
+        ],
+    )
     print(f"{int(valid.sum())} training candidates over {int(train.sum())} windows; {seconds:.0f} s")
     for r in table:
         print(
