@@ -74,7 +74,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     data = jaxmotion.mocap_dir()
-    paths = sorted((data / "cmu16").glob("*.amc"))[: 4 if args.quick else None]
+    paths = sorted((data / "cmu16").glob("*.amc*"))[: 4 if args.quick else None]
     motions = [jaxmotion.at_rate(jaxmotion.load(p), RATE) for p in paths]
     start = time.perf_counter()
     db = jaxmotion.clip_database(motions, window=WINDOW).database

@@ -95,3 +95,6 @@ from .fitting import soft_transition_weights as soft_transition_weights
 from .fitting import top_transitions as top_transitions
 from .fitting import transition_cost as transition_cost
 from .fitting import uniform_weights as uniform_weights
+
+# The distribution jax-diffphys's version; tests/test_foundation.py checks it against pyproject.toml.
+__version__ = "0.1.0"

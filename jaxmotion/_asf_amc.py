@@ -6,7 +6,7 @@ import pathlib
 import jax
 import numpy as np
 
-from ._errors import MotionFileError, parse_number, read_text_lines
+from ._errors import MotionFileError, parse_number, plain_name, read_text_lines
 from ._motion import Motion, Skeleton
 from ._rotations import euler_to_matrix
 
@@ -312,7 +312,7 @@ def read_amc(
     if not frames:
         raise MotionFileError(path, len(lines), "no frames")
     _check_frame(path, frames[-1], frame_lines[-1], width)
-    return _motion_from_frames(asf, frames, frame_rate, degrees, pathlib.Path(path).name)
+    return _motion_from_frames(asf, frames, frame_rate, degrees, plain_name(path))
 
 
 def _check_frame(path, frame: dict, line: int, width: dict[str, int]) -> None:

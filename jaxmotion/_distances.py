@@ -529,12 +529,13 @@ def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense:
 
 @eqx.filter_jit
 def point_cloud_distance(
-    a: Float[Array, "frames_a joints 3"],
-    b: Float[Array, "frames_b joints 3"] | None = None,
+    # Joint and coordinate axes unbound (`_`): the body checks them with errors that name the parameter.
+    a: Float[Array, "frames_a _joints _xyz"],
+    b: Float[Array, "frames_b _joints _xyz"] | None = None,
     *,
     window: int,
-    joint_weights: Float[Array, " joints"] | None = None,
-    frame_weights: Float[Array, " window"] | None = None,
+    joint_weights: Float[Array, " _joints"] | None = None,
+    frame_weights: Float[Array, " _window"] | None = None,
     return_alignment: bool = False,
     tile: int | tuple[int, int] = 600,
     dtype=jnp.float32,

@@ -1,6 +1,7 @@
+import gzip
 import math
 import os
-import pathlib
+import zlib
 
 
 class MotionFileError(ValueError):
@@ -21,14 +22,35 @@ class MotionFileError(ValueError):
         super().__init__(f"{where}: {reason}")
 
 
-def read_text_lines(path: str | os.PathLike) -> list[str]:
-    """The lines of a text file, for the readers: any of LF, CRLF, CR; undecodable bytes become U+FFFD."""
+_GZIP_MAGIC = b"\x1f\x8b"
+
+
+def read_text(path: str | os.PathLike) -> str:
+    """The text of a motion-capture file, gunzipped if it is gzip (by its magic bytes, whatever its name).
+
+    The one place the readers open files. Undecodable bytes become U+FFFD; an unreadable file or a broken
+    gzip stream raises `MotionFileError` naming the file.
+    """
     try:
-        data = pathlib.Path(path).read_bytes()
-    except OSError as error:
-        raise MotionFileError(path, None, f"cannot read the file ({error.strerror or error})") from error
-    text = data.decode("utf-8", errors="replace")
-    return text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
+        with open(path, "rb") as f:
+            data = f.read()
+        if data[:2] == _GZIP_MAGIC:
+            data = gzip.decompress(data)
+    except (OSError, EOFError, zlib.error) as error:
+        reason = getattr(error, "strerror", None) or error
+        raise MotionFileError(path, None, f"cannot read the file ({reason})") from error
+    return data.decode("utf-8", errors="replace")
+
+
+def read_text_lines(path: str | os.PathLike) -> list[str]:
+    """The lines of a text file (or its gzip), for the readers: any of LF, CRLF, CR."""
+    return read_text(path).replace("\r\n", "\n").replace("\r", "\n").split("\n")
+
+
+def plain_name(path: str | os.PathLike) -> str:
+    """The file's name without a trailing `.gz`: `16_11.amc.gz` -> `16_11.amc`."""
+    name = os.path.basename(path)
+    return name[:-3] if name.lower().endswith(".gz") else name
 
 
 def parse_number(path, line: int, token: str, what: str) -> float:

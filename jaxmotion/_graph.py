@@ -14,7 +14,7 @@ import equinox as eqx
 import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
-from jaxtyping import Bool, Float, Int
+from jaxtyping import ArrayLike, Bool, Float, Int
 
 from ._transitions import TransitionDatabase
 
@@ -154,7 +154,7 @@ def graph_from_transitions(
     )
 
 
-def motion_graph(database: TransitionDatabase, mask: Bool[np.ndarray, "w w"]) -> MotionGraph:
+def motion_graph(database: TransitionDatabase, mask: Bool[ArrayLike, "w w"]) -> MotionGraph:
     """The motion graph of a set of transitions of a database.
 
     **Arguments:**

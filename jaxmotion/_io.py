@@ -9,6 +9,7 @@ import numpy as np
 from ._asf_amc import read_amc
 from ._bvh import read_bvh
 from ._clips import fold_root
+from ._errors import plain_name
 from ._motion import Motion, Skeleton
 
 
@@ -23,9 +24,9 @@ def load(
 
     **Arguments:**
 
-    - `path`: a `.bvh` file, or an `.amc` file.
+    - `path`: a `.bvh` file, or an `.amc` file; either may be gzip-compressed (`16_11.amc.gz`).
     - `skeleton`: for `.amc`, the skeleton: an `.asf` path or a `Skeleton` from `read_asf`. By default the one
-        `.asf` file in the same folder (an error if there is none or several).
+        `.asf` (or `.asf.gz`) file in the same folder (an error if there is none or several).
     - `fold_static_root`: if the root joint never moves (constant translation, identity rotation) and has a
         single child, fold it into that child, so that `root_translation` is the moving pelvis. The
         Bandai-Namco BVH files have such a `joint_Root`; without folding their root speed reads as zero.
@@ -36,14 +37,14 @@ def load(
     A `Motion`. Bad files raise `MotionFileError` naming the file and line.
     """
     path = pathlib.Path(path)
-    suffix = path.suffix.lower()
+    suffix = pathlib.Path(plain_name(path)).suffix.lower()  # 16_11.amc.gz reads as .amc
     if suffix == ".bvh":
         if skeleton is not None:
             raise ValueError("load: `skeleton` only applies to .amc files")
         motion = read_bvh(path, **options)
     elif suffix == ".amc":
         if skeleton is None:
-            candidates = sorted(path.parent.glob("*.asf")) + sorted(path.parent.glob("*.ASF"))
+            candidates = sorted(p for p in path.parent.iterdir() if plain_name(p).lower().endswith(".asf"))
             if len(candidates) != 1:
                 raise ValueError(
                     f"load: {path} needs its skeleton; found {len(candidates)} .asf files beside it "

@@ -272,10 +272,11 @@ def transition_mask(database: TransitionDatabase, thresholds: Thresholds) -> Boo
     return minima & (s <= 1.0) & database.allowed()
 
 
+# Clips differ in length: the frame axis is not bound across the sequences (`_frames`).
 def transition_database(
-    positions: Sequence[Float[ArrayLike, "frames joints 3"]],
-    linear_momentum: Sequence[Float[ArrayLike, "frames 3"]],
-    angular_momentum: Sequence[Float[ArrayLike, "frames 3"]],
+    positions: Sequence[Float[ArrayLike, "_frames joints 3"]],
+    linear_momentum: Sequence[Float[ArrayLike, "_frames 3"]],
+    angular_momentum: Sequence[Float[ArrayLike, "_frames 3"]],
     *,
     window: int,
     heading_invariant: bool = True,
