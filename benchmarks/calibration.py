@@ -61,7 +61,7 @@ def main(argv=None):
     observed = clean + 0.5 * jax.random.normal(jax.random.key(0), clean.shape)
     init = jm.Conic(mirror.A * 1.05, mirror.B * 1.01, mirror.C * 0.99)
 
-    run = lambda: jm.calibrate_conic(camera, observed, scene, init=init, grid=grid)
+    run = lambda: jm.calibrate_conic(camera, observed, scene, init=init, grid=grid, throw=False)
     t_jax = best_time(run, repeats=3 if args.quick else 5)
     calibration = run()
 

@@ -93,18 +93,22 @@ def _outcome(estimate, mirror, radii):
 def _subset_fit(camera, mirror, scene, noisy):
     """The least squares from `STARTS` starts on `SUBSET` of the points spread along the scene (all if fewer)."""
     sub = np.linspace(0, scene.shape[0] - 1, min(SUBSET, scene.shape[0])).round().astype(int)
-    return jm.conic_from_points(camera, noisy[sub], scene[sub], opening=mirror.opening, starts=STARTS)
+    return jm.conic_from_points(
+        camera, noisy[sub], scene[sub], opening=mirror.opening, starts=STARTS, throw=False
+    )
 
 
 def _least_squares(camera, mirror, scene, noisy):
     first = _subset_fit(camera, mirror, scene, noisy)
     if scene.shape[0] <= SUBSET:
         return first
-    return jm.conic_from_points(camera, noisy, scene, init=first.conic, starts=0, max_steps=REFINE_STEPS)
+    return jm.conic_from_points(
+        camera, noisy, scene, init=first.conic, starts=0, max_steps=REFINE_STEPS, throw=False
+    )
 
 
 def _calibrate(camera, scene, noisy, init):
-    return jm.calibrate_conic(camera, noisy, scene, init=init, max_steps=CALIBRATION_STEPS)
+    return jm.calibrate_conic(camera, noisy, scene, init=init, max_steps=CALIBRATION_STEPS, throw=False)
 
 
 def _outcomes(mirror, radii, estimates):
@@ -368,7 +372,7 @@ def _sweep(curve_counts, max_points):
 def _verify_one(camera, mirror, scene, clean, radii, noise, sigma):
     noisy = clean + sigma * noise
     first = _subset_fit(camera, mirror, scene, noisy)
-    return _outcome(jm.calibrate_conic(camera, noisy, scene, init=first.conic), mirror, radii)
+    return _outcome(jm.calibrate_conic(camera, noisy, scene, init=first.conic, throw=False), mirror, radii)
 
 
 _verify = eqx.filter_jit(_verify_one)

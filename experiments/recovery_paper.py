@@ -244,7 +244,7 @@ def main(argv=None):
     closed = {}
     # (--quick skips the paper's system here: its solve runs to the step limit and only shows that it fails.)
     for m in progress(METHODS[:1] if args.quick else METHODS, desc="closed square"):
-        found = jm.closed_contour_start(camera, pieces, 1.1 * true_depth, method=m, max_steps=20)
+        found = jm.closed_contour_start(camera, pieces, 1.1 * true_depth, method=m, max_steps=20, throw=False)
         closed[m] = {
             "result": str(found.result).split("<")[-1].rstrip(">") or "successful",
             "successful": bool(found.result == jm.ContourResult.successful),
@@ -271,7 +271,7 @@ def main(argv=None):
     # Figures 7–8: the line segment, start from the conic fitted to three of its points.
     line = jax.tree_util.tree_map(lambda a: a[4:], on_ellipsoid)
     line_pieces = _pieces(camera, taus, line)
-    fit = jm.conic_start(camera, line_pieces[0][1], line_pieces[0][2])
+    fit = jm.conic_start(camera, line_pieces[0][1], line_pieces[0][2], throw=False)
     line_truth = np.asarray(line.mirror_points[0])
     line_recovered = _recover_all(camera, line_pieces, fit.start)
     title = "line segment on the ellipsoid, start from the conic fit"

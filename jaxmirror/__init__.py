@@ -17,7 +17,6 @@ from ._conic_fit import FitResult as FitResult
 from ._conic_fit import LiteralConicFit as LiteralConicFit
 from ._conic_fit import conic_from_points as conic_from_points
 from ._conic_fit import conic_from_three_points as conic_from_three_points
-from ._conic_fit import conic_initial_point as conic_initial_point
 from ._curves import Circle as Circle
 from ._curves import CurveProjection as CurveProjection
 from ._curves import FunctionCurve as FunctionCurve
@@ -30,6 +29,7 @@ from ._initial_values import ClosedContour as ClosedContour
 from ._initial_values import ConicStart as ConicStart
 from ._initial_values import ContourResult as ContourResult
 from ._initial_values import closed_contour_start as closed_contour_start
+from ._initial_values import conic_initial_point as conic_initial_point
 from ._initial_values import conic_start as conic_start
 from ._initial_values import point_on_ray as point_on_ray
 from ._mirrors import Conic as Conic
@@ -40,13 +40,14 @@ from ._recovery import Recovery as Recovery
 from ._recovery import paper_system as paper_system
 from ._recovery import recover_curve as recover_curve
 from ._recovery import recover_path as recover_path
-from ._recovery import specular_normal as specular_normal
 from ._recovery import specular_system as specular_system
 from ._reflection import FOUND as FOUND
 from ._reflection import NOT_CONVERGED as NOT_CONVERGED
 from ._reflection import NOT_VISIBLE as NOT_VISIBLE
 from ._reflection import OUTSIDE_IMAGE as OUTSIDE_IMAGE
 from ._reflection import Projection as Projection
+from ._reflection import ProjectionStatus as ProjectionStatus
+from ._reflection import bisector as bisector
 from ._reflection import forward_project as forward_project
 from ._reflection import reflection_residual as reflection_residual
 from ._rk4 import rk4 as rk4

@@ -6,7 +6,7 @@ the camera centre and focal length. For Gaussian pixel noise of standard deviati
 likelihood estimate; no unbiased estimator has a smaller covariance than the Cramér–Rao bound σ² (JᵀJ)⁻¹,
 J = ∂π/∂θ at the truth (`cramer_rao_bound`).
 
-The parameters are solved in the centred frame of `_conic_fit` (A, B'/ℓ, C'/ℓ² about the mean height of the
+The parameters are solved in the centred frame `CentredFrame` (A, B'/ℓ, C'/ℓ² about the mean height of the
 mirror points, ℓ their RMS radius), camera centre offsets in units of ℓ and the focal length relative to its
 start, so that Levenberg–Marquardt's damping treats them alike. Covariances are reported in the physical
 parameters, in the order of `Calibration.names`.
@@ -20,10 +20,12 @@ from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._camera import Camera
-from ._conic_fit import FitResult, _check_points, _frame
+from ._conic_fit import FitResult
 from ._mirrors import Conic
+from ._misc import CentredFrame, check_points, safe_sqrt
 from ._reflection import forward_project
 
+_LEVENBERG_MARQUARDT = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
 _CAMERA_PARAMETERS = {"centre": ("c1", "c2", "c3"), "focal_length": ("f",)}
 
 
@@ -44,7 +46,7 @@ def _physical(camera: Camera, conic: Conic, names: tuple[str, ...]) -> Float[Arr
     return jnp.stack([values[name] for name in names])
 
 
-def _rebuild(theta: Float[Array, " p"], camera: Camera, conic: Conic, names: tuple[str, ...]):
+def _rebuild(theta: Float[ArrayLike, " p"], camera: Camera, conic: Conic, names: tuple[str, ...]):
     """The camera and conic with the physical parameters `theta` (the others from `camera`, `conic`)."""
     values = dict(zip(names, theta, strict=True))
     centre = jnp.stack([values.get(k, camera.centre[i]) for i, k in enumerate(("c1", "c2", "c3"))])
@@ -55,33 +57,27 @@ def _rebuild(theta: Float[Array, " p"], camera: Camera, conic: Conic, names: tup
 
 
 class _Scaling(eqx.Module):
-    """Affine map between the solver's dimensionless unknowns and the physical parameters."""
+    """Affine map between the solver's dimensionless unknowns and the physical parameters: A, B, C in the
+    centred frame, camera centre offsets in units of its scale, the focal length relative to its start."""
 
-    pivot: Float[Array, ""]
-    length: Float[Array, ""]
+    frame: CentredFrame
     focal_length: Float[Array, ""]
     origin: Float[Array, " p"]
     names: tuple[str, ...] = eqx.field(static=True)
 
-    def to_physical(self, u: Float[Array, " p"]) -> Float[Array, " p"]:
-        z, s = self.pivot, self.length
-        A, local_B, local_C = u[0], u[1] * s, u[2] * s**2
-        rest = [
-            self.origin[k] + u[k] * (self.focal_length if name == "f" else s)
-            for k, name in enumerate(self.names)
-            if k >= 3
-        ]
-        return jnp.stack([A, local_B - 2 * A * z, local_C + local_B * z - A * z**2, *rest])
+    def _units(self) -> Float[Array, " q"]:
+        return jnp.stack([self.focal_length if name == "f" else self.frame.scale for name in self.names[3:]])
 
-    def from_physical(self, theta: Float[Array, " p"]) -> Float[Array, " p"]:
-        z, s = self.pivot, self.length
-        A, B, C = theta[0], theta[1], theta[2]
-        rest = [
-            (theta[k] - self.origin[k]) / (self.focal_length if name == "f" else s)
-            for k, name in enumerate(self.names)
-            if k >= 3
-        ]
-        return jnp.stack([A, (B + 2 * A * z) / s, (C - A * z**2 - B * z) / s**2, *rest])
+    def to_physical(self, u: Float[ArrayLike, " p"]) -> Float[Array, " p"]:
+        if len(self.names) == 3:
+            return self.frame.physical(u)
+        return jnp.concatenate([self.frame.physical(u[:3]), self.origin[3:] + u[3:] * self._units()])
+
+    def from_physical(self, theta: Float[ArrayLike, " p"]) -> Float[Array, " p"]:
+        local = self.frame.local(theta[0], theta[1], theta[2])
+        if len(self.names) == 3:
+            return local
+        return jnp.concatenate([local, (theta[3:] - self.origin[3:]) / self._units()])
 
 
 def _reprojection(theta, camera: Camera, conic: Conic, scene_points, names, projection_options):
@@ -102,7 +98,7 @@ def _jacobian(theta, camera, conic, scene_points, names, projection_options):
     return jacobian, predicted, ok
 
 
-def _inverse_normal_matrix(jacobian: Float[Array, "m p"]) -> tuple[Float[Array, "p p"], Float[Array, ""]]:
+def _inverse_normal_matrix(jacobian: Float[ArrayLike, "m p"]) -> tuple[Float[Array, "p p"], Float[Array, ""]]:
     """(JᵀJ)⁻¹ by the SVD of J (infinite where J has no rank), and J's condition number."""
     _, s, vt = jnp.linalg.svd(jacobian, full_matrices=False)
     positive = s > s[0] * 1e-15
@@ -160,12 +156,12 @@ def calibrate_conic(
     *,
     init: Conic,
     fit_camera: tuple[str, ...] = (),
-    rtol: float = 1e-10,
-    atol: float = 1e-10,
+    solver: optx.AbstractLeastSquaresSolver = _LEVENBERG_MARQUARDT,
     max_steps: int = 256,
     max_condition: float = 1e12,
     max_relative_sd: float = 0.5,
     grid: int = 16,
+    throw: bool = True,
 ) -> Calibration:
     """Fit A, B, C (and optionally the camera's centre and focal length) by minimising reprojection error.
 
@@ -180,19 +176,23 @@ def calibrate_conic(
     - `scene_points`: the known scene points, shape `(n, 3)`.
     - `init`: the start for the conic (for example a `conic_from_points` fit); its `opening` is kept.
     - `fit_camera`: camera parameters to fit as well: any of `"centre"`, `"focal_length"`.
-    - `rtol`, `atol`, `max_steps`: of the Levenberg–Marquardt solver.
+    - `solver`: the optimistix least-squares solver over the dimensionless unknowns (default
+      Levenberg–Marquardt, `rtol = atol = 1e-10`).
+    - `max_steps`: its step limit.
     - `max_condition`: a condition number of J above this gives `FitResult.rank_deficient`.
     - `max_relative_sd`: a standard deviation of A, B or C (from the covariance, relative to the estimate)
       above this gives `FitResult.poorly_determined`. With a camera on the mirror's axis and one scene curve
       the cost has a long flat valley: the solver walks far along it (a few hundred steps) to a minimum that
       may be several times the true A away, and this result says so.
     - `grid`: `forward_project`'s initial-guess grid.
+    - `throw`: raise (as optimistix does) when `result` is not `FitResult.successful`; pass `False` to get the
+      `Calibration` with its `result` instead (for example under `vmap`, where one failure raises for all).
 
     **Returns:**
 
     A `Calibration`: the estimate, its residuals, a covariance from JᵀJ, and the result.
     """
-    image_points, scene_points = _check_points(image_points, scene_points, 1, "calibrate_conic")
+    image_points, scene_points = check_points(image_points, scene_points, 1, "calibrate_conic")
     names = _names(tuple(fit_camera))
     n, p = image_points.shape[0], len(names)
     if 2 * n < p:
@@ -200,8 +200,8 @@ def calibrate_conic(
     options = {"grid": grid}
     theta0 = _physical(camera, init, names)
     start = forward_project(*jax.lax.stop_gradient((camera, init, scene_points)), **options)
-    frame = _frame(start.mirror_points, camera.centre)
-    scaling = jax.lax.stop_gradient(_Scaling(frame.pivot, frame.scale, camera.focal_length, theta0, names))
+    frame = CentredFrame.of(start.mirror_points, camera.centre)
+    scaling = jax.lax.stop_gradient(_Scaling(frame, camera.focal_length, theta0, names))
 
     context = jax.lax.stop_gradient((scaling, camera, init))
 
@@ -239,7 +239,6 @@ def calibrate_conic(
 
     reprojection_residuals.defjvp(reprojection_jvp, symbolic_zeros=True)
 
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
     solution = optx.least_squares(
         lambda u, args: reprojection_residuals(u, *args, context),
         solver,
@@ -271,7 +270,7 @@ def calibrate_conic(
         FitResult.poorly_determined,
     )
     fitted_camera, conic = _rebuild(theta, camera, init, names)
-    return Calibration(
+    calibration = Calibration(
         conic,
         fitted_camera,
         theta,
@@ -285,6 +284,9 @@ def calibrate_conic(
         result,
         solution.stats["num_steps"],
     )
+    if throw:
+        calibration = result.error_if(calibration, result != FitResult.successful)
+    return calibration
 
 
 @eqx.filter_jit
@@ -341,7 +343,7 @@ def sheet_height(conic: Conic, radii: Float[ArrayLike, " k"]) -> Float[Array, " 
     a, b, c = conic.A, conic.B, radii**2 - conic.C
     disc = b * b - 4 * a * c
     real = disc >= 0
-    root = jnp.sqrt(jnp.where(real, disc, 0.0))
+    root = safe_sqrt(disc)
     # The sheet is where opening·(2 A z + B) < 0: the root z = (−b − o√disc)/(2a) = 2c/(−b + o√disc), each
     # form used where it has no cancellation (the second also covers the paraboloid, a = 0).
     o = conic.opening

@@ -1,50 +1,10 @@
 """The pinhole camera: intrinsics, centre and rotation; pixels ↔ metric image coordinates; rays."""
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-
-def _float_array(x: ArrayLike) -> Array:
-    return jnp.asarray(x, dtype=jnp.result_type(float))
-
-
-def _is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
-
-
-def safe_norm(v: Float[Array, "... k"], axis: int = -1) -> Float[Array, "..."]:
-    """Euclidean norm whose gradient is zero (not NaN) at the zero vector.
-
-    **Arguments:**
-
-    - `v`: the vectors.
-    - `axis`: the axis to reduce.
-
-    **Returns:** the norms.
-    """
-    sq = jnp.sum(v * v, axis=axis)
-    positive = sq > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
-
-
-def unit(v: Float[Array, "3"]) -> Float[Array, "3"]:
-    """`v / ‖v‖`, and the zero vector (with zero gradient) for `v = 0`.
-
-    **Arguments:**
-
-    - `v`: a vector.
-
-    **Returns:** the unit vector along `v`.
-    """
-    n = safe_norm(v)
-    return v / jnp.where(n > 0, n, 1.0)
-
-
-def _check_shape(name: str, x: Array, shape: tuple[int, ...]) -> None:
-    if x.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {x.shape}")
+from ._misc import check_shape, float_array, is_concrete, unit
 
 
 class Camera(eqx.Module):
@@ -69,34 +29,34 @@ class Camera(eqx.Module):
     - `image_size`: `(width, height)` in pixels, or `None` for an unbounded image plane. Static.
     """
 
-    focal_length: Float[Array, ""] = eqx.field(converter=_float_array)
-    principal_point: Float[Array, "2"] = eqx.field(converter=_float_array, default=(0.0, 0.0))
-    pixel_pitch: Float[Array, ""] = eqx.field(converter=_float_array, default=10e-6)
-    centre: Float[Array, "3"] = eqx.field(converter=_float_array, default=(0.0, 0.0, 0.0))
+    focal_length: Float[Array, ""] = eqx.field(converter=float_array)
+    principal_point: Float[Array, "2"] = eqx.field(converter=float_array, default=(0.0, 0.0))
+    pixel_pitch: Float[Array, ""] = eqx.field(converter=float_array, default=10e-6)
+    centre: Float[Array, "3"] = eqx.field(converter=float_array, default=(0.0, 0.0, 0.0))
     rotation: Float[Array, "3 3"] = eqx.field(
-        converter=_float_array, default=((1, 0, 0), (0, 1, 0), (0, 0, 1))
+        converter=float_array, default=((1, 0, 0), (0, 1, 0), (0, 0, 1))
     )
     image_size: tuple[int, int] | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
-        _check_shape("focal_length", self.focal_length, ())
-        _check_shape("principal_point", self.principal_point, (2,))
-        _check_shape("pixel_pitch", self.pixel_pitch, ())
-        _check_shape("centre", self.centre, (3,))
-        _check_shape("rotation", self.rotation, (3, 3))
+        check_shape("focal_length", self.focal_length, ())
+        check_shape("principal_point", self.principal_point, (2,))
+        check_shape("pixel_pitch", self.pixel_pitch, ())
+        check_shape("centre", self.centre, (3,))
+        check_shape("rotation", self.rotation, (3, 3))
         if self.image_size is not None:
             if len(self.image_size) != 2 or min(self.image_size) <= 0:
                 raise ValueError(f"image_size must be (width, height) > 0 pixels, got {self.image_size}")
-        if _is_concrete(self.focal_length) and not self.focal_length > 0:
+        if is_concrete(self.focal_length) and not self.focal_length > 0:
             raise ValueError(f"focal_length must be positive, got {self.focal_length}")
-        if _is_concrete(self.pixel_pitch) and not self.pixel_pitch > 0:
+        if is_concrete(self.pixel_pitch) and not self.pixel_pitch > 0:
             raise ValueError(f"pixel_pitch must be positive, got {self.pixel_pitch}")
-        if _is_concrete(self.rotation):
+        if is_concrete(self.rotation):
             err = jnp.max(jnp.abs(self.rotation.T @ self.rotation - jnp.eye(3)))
             if not err < 1e-6 or not jnp.linalg.det(self.rotation) > 0:
                 raise ValueError(f"rotation must be a proper rotation matrix, got {self.rotation}")
 
-    def pixel_to_metric(self, uv: Float[Array, "2"]) -> Float[Array, "2"]:
+    def pixel_to_metric(self, uv: Float[ArrayLike, "2"]) -> Float[Array, "2"]:
         """Metric image coordinates of a pixel position.
 
         **Arguments:**
@@ -105,11 +65,11 @@ class Camera(eqx.Module):
 
         **Returns:** `m = (uv - principal_point) * pixel_pitch`, metres.
         """
-        uv = _float_array(uv)
-        _check_shape("uv", uv, (2,))
+        uv = float_array(uv)
+        check_shape("uv", uv, (2,))
         return (uv - self.principal_point) * self.pixel_pitch
 
-    def metric_to_pixel(self, m: Float[Array, "2"]) -> Float[Array, "2"]:
+    def metric_to_pixel(self, m: Float[ArrayLike, "2"]) -> Float[Array, "2"]:
         """Pixel position of metric image coordinates (the inverse of `pixel_to_metric`).
 
         **Arguments:**
@@ -118,11 +78,11 @@ class Camera(eqx.Module):
 
         **Returns:** pixel coordinates `uv`.
         """
-        m = _float_array(m)
-        _check_shape("m", m, (2,))
+        m = float_array(m)
+        check_shape("m", m, (2,))
         return m / self.pixel_pitch + self.principal_point
 
-    def ray(self, m: Float[Array, "2"]) -> Float[Array, "3"]:
+    def ray(self, m: Float[ArrayLike, "2"]) -> Float[Array, "3"]:
         """The unit direction, in world coordinates, of the camera ray through an image point (the paper's Vr).
 
         **Arguments:**
@@ -131,11 +91,11 @@ class Camera(eqx.Module):
 
         **Returns:** `rotation @ (m1, m2, f) / ‖(m1, m2, f)‖`.
         """
-        m = _float_array(m)
-        _check_shape("m", m, (2,))
+        m = float_array(m)
+        check_shape("m", m, (2,))
         return unit(self.rotation @ jnp.concatenate([m, self.focal_length[None]]))
 
-    def depth(self, x: Float[Array, "3"]) -> Float[Array, ""]:
+    def depth(self, x: Float[ArrayLike, "3"]) -> Float[Array, ""]:
         """Depth of a world point along the optical axis (positive in front of the camera).
 
         **Arguments:**
@@ -144,9 +104,9 @@ class Camera(eqx.Module):
 
         **Returns:** the third camera coordinate of `x`.
         """
-        return (self.rotation.T @ (_float_array(x) - self.centre))[2]
+        return (self.rotation.T @ (float_array(x) - self.centre))[2]
 
-    def project(self, x: Float[Array, "3"]) -> Float[Array, "2"]:
+    def project(self, x: Float[ArrayLike, "3"]) -> Float[Array, "2"]:
         """Metric image point of a world point.
 
         Points at zero depth get a finite placeholder instead of a division by zero; test `depth(x) > 0` to
@@ -158,13 +118,13 @@ class Camera(eqx.Module):
 
         **Returns:** `m = f (d1, d2) / d3` with `d = rotation.T @ (x - centre)`.
         """
-        x = _float_array(x)
-        _check_shape("x", x, (3,))
+        x = float_array(x)
+        check_shape("x", x, (3,))
         d = self.rotation.T @ (x - self.centre)
         d3 = jnp.where(d[2] == 0, 1.0, d[2])
         return self.focal_length * d[:2] / d3
 
-    def in_image(self, m: Float[Array, "2"]) -> Bool[Array, ""]:
+    def in_image(self, m: Float[ArrayLike, "2"]) -> Bool[Array, ""]:
         """Whether a metric image point falls inside the image (always true without `image_size`).
 
         **Arguments:**

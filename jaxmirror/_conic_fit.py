@@ -11,11 +11,9 @@ unit bisector of the directions from x_j to P_j and to c (`conic_from_points`).
 The unknowns are solved in a centred, dimensionless frame. A mirror patch a few centimetres across seen from
 several centimetres away has heights x3 that vary little, so the columns x3², x3 and 1 of A, B and C are
 nearly parallel; writing F = ρ² + A d² + B' d − C' with d = x3 − z̄ about the patch's mean height z̄, and
-dividing lengths by the patch's RMS radius ℓ, removes that. Condition numbers and singular values refer to
+dividing lengths by the patch's RMS radius ℓ, removes that (`CentredFrame`, shared with `calibrate_conic`). Condition numbers and singular values refer to
 this frame (unknowns d_j/ℓ, α_j ℓ, A, B'/ℓ, C'/ℓ²; residuals F/(‖∇F‖ ℓ), N × h and the reflection equation).
 """
-
-from typing import Literal
 
 import equinox as eqx
 import jax
@@ -24,8 +22,13 @@ import lineax as lx
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from ._camera import Camera, safe_norm, unit
+from ._camera import Camera
 from ._mirrors import Conic
+from ._misc import CentredFrame, check_points, safe_norm, unit
+from ._reflection import bisector
+
+_DOGLEG = optx.Dogleg(rtol=1e-10, atol=1e-10, linear_solver=lx.SVD())
+_LEVENBERG_MARQUARDT = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10, linear_solver=lx.SVD())
 
 
 class FitResult(optx.RESULTS):  # pyright: ignore
@@ -54,66 +57,43 @@ class _Data(eqx.Module):
     opening: int = eqx.field(static=True)
 
 
-class _Frame(eqx.Module):
-    pivot: Float[Array, ""]
-    scale: Float[Array, ""]
+def _encode(heights: Float[ArrayLike, " n"], A, B, C, frame: CentredFrame) -> Float[Array, " k"]:
+    """The frame's unknowns (d_j/ℓ, A, B'/ℓ, C'/ℓ²) of mirror heights and a conic."""
+    return jnp.concatenate([(heights - frame.pivot) / frame.scale, frame.local(A, B, C)])
 
 
-def _frame(x: Float[Array, "n 3"], centre: Float[Array, "3"]) -> _Frame:
-    """The centred frame of a patch of mirror points: their mean height, their RMS distance from the axis."""
-    rms_radius = jnp.sqrt(jnp.mean(x[:, 0] ** 2 + x[:, 1] ** 2))
-    # A patch on the axis has no radius; the distance from the camera then sets the scale.
-    floor = 1e-3 * jnp.mean(safe_norm(x - centre[None, :]))
-    return jax.lax.stop_gradient(_Frame(jnp.mean(x[:, 2]), jnp.maximum(rms_radius, floor)))
+def _decode(u: Float[ArrayLike, " k"], n: int, frame: CentredFrame):
+    """Heights and (A, B, C) from the frame's unknowns (the inverse of `_encode`)."""
+    A, B, C = frame.physical(u[n : n + 3])
+    return frame.pivot + frame.scale * u[:n], A, B, C
 
 
-def _encode(heights, A, B, C, frame: _Frame) -> Float[Array, " k"]:
-    z, s = frame.pivot, frame.scale
-    local_B = B + 2 * A * z
-    local_C = C - A * z**2 - B * z
-    return jnp.concatenate([(heights - z) / s, jnp.stack([A, local_B / s, local_C / s**2])])
-
-
-def _decode(u: Float[Array, " k"], n: int, frame: _Frame):
-    """Heights and (A, B, C) from the frame's unknowns; also the local (B', C') of F = ρ² + A d² + B' d − C'."""
-    z, s = frame.pivot, frame.scale
-    A, local_B, local_C = u[-3], u[-2] * s, u[-1] * s**2
-    heights = z + s * u[:n]
-    B = local_B - 2 * A * z
-    C = local_C + local_B * z - A * z**2
-    return heights, A, B, C
-
-
-def _ray_points(data: _Data, heights: Float[Array, " n"]) -> Float[Array, "n 3"]:
+def _ray_points(data: _Data, heights: Float[ArrayLike, " n"]) -> Float[Array, "n 3"]:
     v, c = data.directions, data.centre
     return c[None, :] + ((heights - c[2]) / v[:, 2])[:, None] * v
 
 
-def _gradient(x: Float[Array, "n 3"], A, B) -> Float[Array, "n 3"]:
+def _gradient(x: Float[ArrayLike, "n 3"], A, B) -> Float[Array, "n 3"]:
     return jnp.stack([2 * x[:, 0], 2 * x[:, 1], 2 * A * x[:, 2] + B], axis=-1)
 
 
-def _bisectors(data: _Data, x: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
-    return jax.vmap(lambda xj, pj: unit(unit(pj - xj) + unit(data.centre - xj)))(x, data.scene_points)
+def _bisectors(data: _Data, x: Float[ArrayLike, "n 3"]) -> Float[Array, "n 3"]:
+    return jax.vmap(bisector, in_axes=(0, 0, None))(x, data.scene_points, data.centre)
 
 
-def _units(v: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
-    return jax.vmap(unit)(v)
-
-
-def _literal_residuals(u: Float[Array, " 9"], args) -> Float[Array, " 9"]:
+def _literal_residuals(u: Float[ArrayLike, " 9"], args) -> Float[Array, " 9"]:
     """The paper's 9 equations α_j (x_j − P_j) − (Vr − 2⟨N, Vr⟩N); unknowns (d_j/ℓ, A, B'/ℓ, C'/ℓ², α_j ℓ)."""
     data, frame = args
-    heights, A, B, _ = _decode(u[:6], 3, frame)
+    heights, A, B, _ = _decode(u, 3, frame)
     alphas = u[6:] / frame.scale
     x = _ray_points(data, heights)
-    normals = _units(_gradient(x, A, B))
-    rays = _units(data.directions)
+    normals = unit(_gradient(x, A, B))
+    rays = unit(data.directions)
     reflected = rays - 2 * jnp.sum(normals * rays, axis=-1, keepdims=True) * normals
     return (alphas[:, None] * (x - data.scene_points) - reflected).reshape(-1)
 
 
-def _wellposed_residuals(u: Float[Array, " k"], args) -> Float[Array, " m"]:
+def _wellposed_residuals(u: Float[ArrayLike, " k"], args) -> Float[Array, " m"]:
     """Per point F(x_j)/(‖∇F‖ ℓ) and N(x_j) × h_j; unknowns (d_j/ℓ, A, B'/ℓ, C'/ℓ²)."""
     data, frame = args
     n = data.directions.shape[0]
@@ -130,7 +110,7 @@ def _wellposed_residuals(u: Float[Array, " k"], args) -> Float[Array, " m"]:
     return jnp.concatenate([implicit / (norm * frame.scale), cross.reshape(-1)])
 
 
-def _linear_conic(x: Float[Array, "n 3"], data: _Data, frame: _Frame) -> Float[Array, "3"]:
+def _linear_conic(x: Float[ArrayLike, "n 3"], data: _Data, frame: CentredFrame) -> Float[Array, "3"]:
     """(A, B'/ℓ, C'/ℓ²) for fixed mirror points: F(x_j) = 0 and ∇F ∥ h_j are linear in them (least squares)."""
     h = _bisectors(data, x)
     h1, h2, h3 = h[:, 0], h[:, 1], h[:, 2]
@@ -148,32 +128,14 @@ def _linear_conic(x: Float[Array, "n 3"], data: _Data, frame: _Frame) -> Float[A
     return jnp.linalg.lstsq(rows, rhs)[0]
 
 
-def _camera_rays(camera: Camera, image_points: Float[Array, "n 2"], pixels: bool) -> Float[Array, "n 3"]:
+def _camera_rays(camera: Camera, image_points: Float[ArrayLike, "n 2"], pixels: bool) -> Float[Array, "n 3"]:
     metric = jax.vmap(camera.pixel_to_metric)(image_points) if pixels else image_points
     return jax.vmap(camera.ray)(metric)
 
 
-def _check_points(image_points, scene_points, minimum: int, name: str) -> tuple[Array, Array]:
-    image_points = jnp.asarray(image_points, dtype=float)
-    scene_points = jnp.asarray(scene_points, dtype=float)
-    if image_points.ndim != 2 or image_points.shape[1] != 2:
-        raise ValueError(f"{name}: `image_points` must have shape (n, 2), got {image_points.shape}")
-    if scene_points.shape != (image_points.shape[0], 3):
-        raise ValueError(
-            f"{name}: `scene_points` must have shape ({image_points.shape[0]}, 3) to match `image_points`, "
-            f"got {scene_points.shape}"
-        )
-    if image_points.shape[0] < minimum:
-        raise ValueError(
-            f"{name}: needs at least {minimum} points, got {image_points.shape[0]} (fewer equations than "
-            "unknowns)"
-        )
-    return image_points, scene_points
-
-
 class _Start(eqx.Module):
     u: Float[Array, " k"]
-    frame: _Frame
+    frame: CentredFrame
 
 
 def _depth_starts(data: _Data, count: int) -> _Start:
@@ -182,12 +144,12 @@ def _depth_starts(data: _Data, count: int) -> _Start:
     Without a guess the mirror's distance is unknown; each depth comes with the conic that best fits its
     points linearly.
     """
-    rays = _units(data.directions)
+    rays = unit(data.directions)
     reach = jnp.median(safe_norm(data.scene_points - data.centre[None, :]))
 
     def at_depth(depth):
         x = data.centre[None, :] + depth * rays
-        frame = _frame(x, data.centre)
+        frame = CentredFrame.of(x, data.centre)
         return _Start(
             jnp.concatenate([(x[:, 2] - frame.pivot) / frame.scale, _linear_conic(x, data, frame)]), frame
         )
@@ -197,7 +159,7 @@ def _depth_starts(data: _Data, count: int) -> _Start:
 
 def _guess_start(data: _Data, init: Conic) -> _Start:
     """The start (batch of one) where the guessed conic's sheet meets the camera rays."""
-    rays = _units(data.directions)
+    rays = unit(data.directions)
     t, hit = jax.vmap(init.intersect, in_axes=(None, 0))(data.centre, rays)
 
     def nearest(ray):
@@ -213,7 +175,7 @@ def _guess_start(data: _Data, init: Conic) -> _Start:
     mean_known = jnp.sum(jnp.where(known, t, 0.0)) / jnp.maximum(jnp.sum(known), 1)
     t = jnp.where(known, t, jnp.where(jnp.any(known), mean_known, 0.1 * reach))
     x = data.centre[None, :] + t[:, None] * rays
-    frame = _frame(x, data.centre)
+    frame = CentredFrame.of(x, data.centre)
     return jax.tree.map(lambda a: a[None], _Start(_encode(x[:, 2], init.A, init.B, init.C, frame), frame))
 
 
@@ -227,12 +189,12 @@ def _starts(data: _Data, init: Conic | None, count: int) -> _Start:
     )
 
 
-def _literal_alphas(u: Float[Array, " 6"], data: _Data, frame: _Frame) -> Float[Array, " 3"]:
+def _literal_alphas(u: Float[ArrayLike, " 6"], data: _Data, frame: CentredFrame) -> Float[Array, " 3"]:
     """α_j from the normals of a start: the least-squares fit of α (x − P) to the reflected ray."""
     heights, A, B, _ = _decode(u, 3, frame)
     x = _ray_points(data, heights)
-    normals = _units(_gradient(x, A, B))
-    rays = _units(data.directions)
+    normals = unit(_gradient(x, A, B))
+    rays = unit(data.directions)
     reflected = rays - 2 * jnp.sum(normals * rays, -1, keepdims=True) * normals
     offsets = x - data.scene_points
     return jnp.sum(reflected * offsets, -1) / jnp.sum(offsets * offsets, -1)
@@ -242,7 +204,7 @@ class _Solved(eqx.Module):
     """One solution, re-expressed in the centred frame of its own mirror points."""
 
     u: Float[Array, " k"]
-    frame: _Frame
+    frame: CentredFrame
     heights: Float[Array, " n"]
     abc: Float[Array, "3"]
     alphas: Float[Array, " a"]
@@ -265,7 +227,7 @@ def _solve_and_check(residuals, solver, start: _Start, data: _Data, max_steps, m
     heights, A, B, C = _decode(solution.value[: n + 3], n, start.frame)
     alphas = solution.value[n + 3 :] / start.frame.scale
     x = _ray_points(data, heights)
-    frame = _frame(x, data.centre)
+    frame = CentredFrame.of(x, data.centre)
     u = jnp.concatenate([_encode(heights, A, B, C, frame), alphas * frame.scale])
     r = residuals(u, (data, frame))
     # a diagnostic: no derivatives (they would differentiate the residuals twice, and an SVD)
@@ -353,10 +315,10 @@ def conic_from_points(
     starts: int = 12,
     pixels: bool = True,
     opening: int = 1,
-    rtol: float = 1e-10,
-    atol: float = 1e-10,
+    solver: optx.AbstractLeastSquaresSolver = _DOGLEG,
     max_steps: int = 256,
     max_condition: float = 1e10,
+    throw: bool = True,
 ) -> ConicFit:
     """Fit the conic mirror to n ≥ 2 scene points and their images (the well-posed least squares).
 
@@ -379,24 +341,26 @@ def conic_from_points(
       purely local fit from `init`.
     - `pixels`: the unit of `image_points`.
     - `opening`: the fitted conic's sheet (see `Conic`) when `init` is `None`; `init.opening` otherwise.
-    - `rtol`, `atol`, `max_steps`: of the dogleg solver.
+    - `solver`: the optimistix least-squares solver (default dogleg with an SVD linear solve, `rtol = atol =
+      1e-10`: with the camera on the axis the cost has a long curved valley in which Levenberg–Marquardt takes
+      hundreds of steps, dogleg tens).
+    - `max_steps`: the solver's step limit.
     - `max_condition`: a condition number above this gives `FitResult.rank_deficient`.
+    - `throw`: raise (as optimistix does) when `result` is not `FitResult.successful`; pass `False` to get the
+      `ConicFit` with its `result` instead (for example under `vmap`, where one failure would raise for all).
 
     **Returns:**
 
     A `ConicFit`: the conic, the heights, the mirror points, the result and the condition number.
     """
-    image_points, scene_points = _check_points(image_points, scene_points, 2, "conic_from_points")
+    image_points, scene_points = check_points(image_points, scene_points, 2, "conic_from_points")
     if starts < (1 if init is None else 0):
         raise ValueError(
             f"conic_from_points: `starts` must be at least {1 if init is None else 0}, got {starts}"
         )
     data = _data(camera, image_points, scene_points, pixels, opening if init is None else init.opening)
-    # Dogleg, not Levenberg–Marquardt: with the camera on the axis the cost has a long curved valley (see the
-    # module docstring of the tests) in which Levenberg–Marquardt takes hundreds of steps, dogleg tens.
-    solver = optx.Dogleg(rtol=rtol, atol=atol, linear_solver=lx.SVD())
     solved = _best(_wellposed_residuals, solver, _starts(data, init, starts), data, max_steps, max_condition)
-    return ConicFit(
+    fit = ConicFit(
         Conic(*solved.abc, opening=data.opening),
         solved.heights,
         solved.mirror_points,
@@ -407,6 +371,9 @@ def conic_from_points(
         solved.cost,
         solved.num_steps,
     )
+    if throw:
+        fit = fit.result.error_if(fit, fit.result != FitResult.successful)
+    return fit
 
 
 class LiteralConicFit(eqx.Module):
@@ -439,12 +406,10 @@ def conic_from_three_points(
     scene_points: Float[ArrayLike, "3 3"],
     *,
     init: Conic | None = None,
-    method: Literal["levenberg_marquardt", "newton"] = "levenberg_marquardt",
     starts: int = 12,
     pixels: bool = True,
     opening: int = 1,
-    rtol: float = 1e-10,
-    atol: float = 1e-10,
+    solver: optx.AbstractRootFinder | optx.AbstractLeastSquaresSolver = _LEVENBERG_MARQUARDT,
     max_steps: int = 256,
     max_condition: float = 1e10,
 ) -> LiteralConicFit:
@@ -457,24 +422,19 @@ def conic_from_three_points(
     **Arguments:**
 
     - `camera`, `image_points` (shape `(3, 2)`), `scene_points` (shape `(3, 3)`), `init`, `starts`, `pixels`,
-      `opening`, `rtol`, `atol`, `max_steps`, `max_condition`: as in `conic_from_points`.
-    - `method`: `"levenberg_marquardt"` (least squares) or `"newton"` (optimistix's Newton root finder).
+      `opening`, `max_steps`, `max_condition`: as in `conic_from_points`.
+    - `solver`: an optimistix least-squares solver (default Levenberg–Marquardt with an SVD linear solve,
+      `rtol = atol = 1e-10`) or root finder (for example `optx.Newton`).
 
     **Returns:**
 
     A `LiteralConicFit`, with the nine singular values of the Jacobian at the solution.
     """
-    image_points, scene_points = _check_points(image_points, scene_points, 3, "conic_from_three_points")
+    image_points, scene_points = check_points(image_points, scene_points, 3, "conic_from_three_points")
     if image_points.shape[0] != 3:
         raise ValueError(
             f"conic_from_three_points: the paper's system takes exactly 3 points, got {image_points.shape[0]}"
         )
-    if method == "newton":
-        solver = optx.Newton(rtol=rtol, atol=atol)
-    elif method == "levenberg_marquardt":
-        solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.SVD())
-    else:
-        raise ValueError(f"conic_from_three_points: unknown `method` {method!r}")
     if starts < (1 if init is None else 0):
         raise ValueError(
             f"conic_from_three_points: `starts` must be at least {1 if init is None else 0}, got {starts}"
@@ -498,28 +458,3 @@ def conic_from_three_points(
         solved.cost,
         solved.num_steps,
     )
-
-
-def conic_initial_point(
-    camera: Camera, conic: Conic, image_point: Float[ArrayLike, "2"], *, pixels: bool = True
-) -> tuple[Float[Array, "3"], Array]:
-    """The mirror point of an image point on a fitted conic: the initial value for `recover_curve`.
-
-    **Arguments:**
-
-    - `camera`: the `Camera`.
-    - `conic`: the conic (for example `conic_from_points(...).conic`).
-    - `image_point`: the image point, shape `(2,)`, in pixels (metric with `pixels=False`).
-    - `pixels`: the unit of `image_point`.
-
-    **Returns:**
-
-    `(x, hit)`: where the camera ray of the image point meets the conic's sheet, shape `(3,)`, and whether it
-    does (`x` is the camera centre, and meaningless, where it does not).
-    """
-    image_point = jnp.asarray(image_point, dtype=float)
-    if image_point.shape != (2,):
-        raise ValueError(f"conic_initial_point: `image_point` must have shape (2,), got {image_point.shape}")
-    ray = camera.ray(camera.pixel_to_metric(image_point) if pixels else image_point)
-    t, hit = conic.intersect(camera.centre, ray)
-    return camera.centre + jnp.where(hit, t, 0.0) * ray, hit

@@ -1,23 +1,24 @@
 """Scene curves parameterised by τ, and their exact projection through the mirror with the image flow dm/dτ."""
 
 import abc
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._camera import Camera, _check_shape, _float_array, unit
+from ._camera import Camera
 from ._mirrors import MirrorOfRevolution
-from ._reflection import forward_project
+from ._misc import check_shape, float_array, unit
+from ._reflection import ProjectionStatus, forward_project
 
 
 class SceneCurve(eqx.Module):
     """A curve in the scene, `τ ↦ P(τ)` (abstract). Call it on a scalar τ to get a point `(3,)`."""
 
     @abc.abstractmethod
-    def __call__(self, tau: Float[Array, ""]) -> Float[Array, "3"]:
+    def __call__(self, tau: Float[ArrayLike, ""]) -> Float[Array, "3"]:
         """The scene point at `tau`.
 
         **Arguments:**
@@ -36,12 +37,12 @@ class LineSegment(SceneCurve):
     - `start`, `end`: the end points, shape `(3,)`.
     """
 
-    start: Float[Array, "3"] = eqx.field(converter=_float_array)
-    end: Float[Array, "3"] = eqx.field(converter=_float_array)
+    start: Float[Array, "3"] = eqx.field(converter=float_array)
+    end: Float[Array, "3"] = eqx.field(converter=float_array)
 
     def __check_init__(self):
-        _check_shape("start", self.start, (3,))
-        _check_shape("end", self.end, (3,))
+        check_shape("start", self.start, (3,))
+        check_shape("end", self.end, (3,))
 
     def __call__(self, tau):
         return self.start + tau * (self.end - self.start)
@@ -57,14 +58,21 @@ class Polygon(SceneCurve):
     - `vertices`: the corners in order, shape `(k, 3)`, `k ≥ 3`.
     """
 
-    vertices: Float[Array, "k 3"] = eqx.field(converter=_float_array)
+    vertices: Float[Array, "k 3"] = eqx.field(converter=float_array)
 
     def __check_init__(self):
         if self.vertices.ndim != 2 or self.vertices.shape[1] != 3 or self.vertices.shape[0] < 3:
             raise ValueError(f"vertices must have shape (k, 3) with k ≥ 3, got {self.vertices.shape}")
 
     @classmethod
-    def rectangle(cls, centre: ArrayLike, width: ArrayLike, height: ArrayLike, *, axes=None) -> "Polygon":
+    def rectangle(
+        cls,
+        centre: Float[ArrayLike, "3"] | Sequence[float],
+        width: ArrayLike,
+        height: ArrayLike,
+        *,
+        axes=None,
+    ) -> "Polygon":
         """An axis-aligned rectangle in the plane spanned by `axes`.
 
         **Arguments:**
@@ -75,15 +83,17 @@ class Polygon(SceneCurve):
 
         **Returns:** the `Polygon`, corners counter-clockwise about `u × v` starting at `centre − u w/2 − v h/2`.
         """
-        centre = _float_array(centre)
-        _check_shape("centre", centre, (3,))
-        u, v = _float_array(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)) if axes is None else axes)
-        hw, hh = _float_array(width) / 2, _float_array(height) / 2
+        centre = float_array(centre)
+        check_shape("centre", centre, (3,))
+        u, v = float_array(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)) if axes is None else axes)
+        hw, hh = float_array(width) / 2, float_array(height) / 2
         signs = ((-1, -1), (1, -1), (1, 1), (-1, 1))
         return cls(jnp.stack([centre + su * hw * u + sv * hh * v for su, sv in signs]))
 
     @classmethod
-    def square(cls, centre: ArrayLike, side: ArrayLike, *, axes=None) -> "Polygon":
+    def square(
+        cls, centre: Float[ArrayLike, "3"] | Sequence[float], side: ArrayLike, *, axes=None
+    ) -> "Polygon":
         """A square; see `rectangle`.
 
         **Arguments:**
@@ -117,14 +127,14 @@ class Circle(SceneCurve):
       right-handed frame.
     """
 
-    centre: Float[Array, "3"] = eqx.field(converter=_float_array)
-    radius: Float[Array, ""] = eqx.field(converter=_float_array)
-    normal: Float[Array, "3"] = eqx.field(converter=_float_array, default=(0.0, 0.0, 1.0))
+    centre: Float[Array, "3"] = eqx.field(converter=float_array)
+    radius: Float[Array, ""] = eqx.field(converter=float_array)
+    normal: Float[Array, "3"] = eqx.field(converter=float_array, default=(0.0, 0.0, 1.0))
 
     def __check_init__(self):
-        _check_shape("centre", self.centre, (3,))
-        _check_shape("radius", self.radius, ())
-        _check_shape("normal", self.normal, (3,))
+        check_shape("centre", self.centre, (3,))
+        check_shape("radius", self.radius, ())
+        check_shape("normal", self.normal, (3,))
 
     def __call__(self, tau):
         n = unit(self.normal)
@@ -168,7 +178,7 @@ class CurveProjection(eqx.Module):
     - `image_points`: `(n, 2)`, metric image points `m(τ)`.
     - `image_flow`: `(n, 2)`, the exact image flow `dm/dτ` (one-sided, from above, at a polygon's corners).
     - `ok`: `(n,)`, whether each point was found and is in the image.
-    - `status`: `(n,)`, the `forward_project` status codes.
+    - `status`: the `forward_project` `ProjectionStatus` of each point (`(n,)`).
     """
 
     taus: Float[Array, " n"]
@@ -177,14 +187,14 @@ class CurveProjection(eqx.Module):
     image_points: Float[Array, "n 2"]
     image_flow: Float[Array, "n 2"]
     ok: Bool[Array, " n"]
-    status: Int[Array, " n"]
+    status: ProjectionStatus
 
 
 def project_curve(
     camera: Camera,
     mirror: MirrorOfRevolution,
     curve: SceneCurve,
-    taus: Float[Array, " n"],
+    taus: Float[ArrayLike, " n"],
     **solver_options,
 ) -> CurveProjection:
     """Project a scene curve through the mirror, with its exact image flow.
@@ -198,11 +208,11 @@ def project_curve(
     - `mirror`: the mirror.
     - `curve`: any `SceneCurve`.
     - `taus`: the curve parameters, shape `(n,)`.
-    - `**solver_options`: keyword options of `forward_project` (`grid`, `rtol`, `atol`, `max_steps`).
+    - `**solver_options`: keyword options of `forward_project` (`grid`, `solver`, `max_steps`, ...).
 
     **Returns:** a `CurveProjection`; `image_flow` is zero where `ok` is false.
     """
-    taus = _float_array(taus)
+    taus = float_array(taus)
     if taus.ndim != 1:
         raise ValueError(f"taus must have shape (n,), got {taus.shape}")
 

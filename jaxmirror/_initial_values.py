@@ -1,5 +1,6 @@
-"""Initial values for `recover_curve`: a known start on the camera ray, the start that closes a contour, and
-the start on a conic fitted to a few points of the curve (through `conic_from_points` of `_conic_fit.py`).
+"""Initial values for `recover_curve`: a known start on the camera ray, the start that closes a contour, the
+point of a known conic on an image point's ray, and the start on a conic fitted to a few points of the curve
+(through `conic_from_points` of `_conic_fit.py`).
 """
 
 from collections.abc import Sequence
@@ -12,7 +13,8 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._camera import Camera
-from ._conic_fit import ConicFit, conic_from_points, conic_initial_point
+from ._conic_fit import ConicFit, conic_from_points
+from ._mirrors import Conic
 from ._recovery import Recovery, recover_path
 
 
@@ -37,6 +39,34 @@ def point_on_ray(
         raise ValueError(f"point_on_ray: `image_point` must have shape (2,), got {image_point.shape}")
     m = camera.pixel_to_metric(image_point) if pixels else image_point
     return camera.centre + jnp.asarray(depth, dtype=float) * camera.ray(m)
+
+
+def conic_initial_point(
+    camera: Camera, conic: Conic, image_point: Float[ArrayLike, "2"], *, pixels: bool = True
+) -> tuple[Float[Array, "3"], Bool[Array, ""]]:
+    """The mirror point of an image point on a fitted conic: the initial value for `recover_curve`.
+
+    **Arguments:**
+
+    - `camera`: the `Camera`.
+    - `conic`: the conic (for example `conic_from_points(...).conic`).
+    - `image_point`: the image point, shape `(2,)`, in pixels (metric with `pixels=False`).
+    - `pixels`: the unit of `image_point`.
+
+    **Returns:**
+
+    `(x, hit)`: where the camera ray of the image point meets the conic's sheet, shape `(3,)`, and whether it
+    does (`x` is the camera centre, and meaningless, where it does not).
+    """
+    image_point = jnp.asarray(image_point, dtype=float)
+    if image_point.shape != (2,):
+        raise ValueError(f"conic_initial_point: `image_point` must have shape (2,), got {image_point.shape}")
+    ray = camera.ray(camera.pixel_to_metric(image_point) if pixels else image_point)
+    t, hit = conic.intersect(camera.centre, ray)
+    return camera.centre + jnp.where(hit, t, 0.0) * ray, hit
+
+
+_GAUSS_NEWTON = optx.GaussNewton(rtol=1e-10, atol=1e-14)
 
 
 class ContourResult(optx.RESULTS):  # pyright: ignore
@@ -87,11 +117,11 @@ def closed_contour_start(
     depth_guess: Float[ArrayLike, ""],
     *,
     method: str = "specular",
-    rtol: float = 1e-10,
-    atol: float = 1e-14,
+    solver: optx.AbstractLeastSquaresSolver = _GAUSS_NEWTON,
     max_steps: int = 50,
     gap_tol: float = 1e-6,
     min_sensitivity: float = 1e-7,
+    throw: bool = True,
     **options,
 ) -> ClosedContour:
     """Find the start depth at which the curve recovered around a closed contour comes back to its start.
@@ -107,28 +137,35 @@ def closed_contour_start(
     - `pieces`: `(taus, image_points, scene_points, image_flow)` per piece, as for `recover_path`.
     - `depth_guess`: the initial guess of the start depth (distance from the camera centre), metres.
     - `method`: the recovery system (`"specular"`, `"depth"` or `"paper"`).
-    - `rtol`, `atol`: the solver's tolerances on the depth.
+    - `solver`: the optimistix least-squares solver over the start depth, in units of `depth_guess` (default
+      Gauss–Newton, `rtol = 1e-10`, `atol = 1e-14`: its tolerances are relative to the guess).
     - `max_steps`: the solver's iteration limit.
     - `gap_tol`: the largest closure gap, relative to the depth, accepted as closed.
     - `min_sensitivity`: the smallest `sensitivity` (see `ClosedContour`) accepted as determining the start.
+    - `throw`: raise (as optimistix does) when `result` is not `ContourResult.successful`; `False` returns the
+      `ClosedContour` with its `result`.
     - `**options`: more keyword arguments of `recover_curve` (`pixels`, `steps`, ...).
 
     **Returns:**
 
-    A `ClosedContour`; check `result == ContourResult.successful` before trusting `start`.
+    A `ClosedContour` (with `throw=False`, check `result == ContourResult.successful` before trusting
+    `start`).
     """
     if len(pieces) == 0:
         raise ValueError("closed_contour_start: `pieces` is empty")
     if "image_flow" in options:
         raise ValueError("closed_contour_start: give `image_flow` in the pieces, not as an option")
-    return _closed_contour(
-        camera, tuple(pieces), depth_guess, method, rtol, atol, max_steps, gap_tol, min_sensitivity, options
+    contour = _closed_contour(
+        camera, tuple(pieces), depth_guess, method, solver, max_steps, gap_tol, min_sensitivity, options
     )
+    if throw:
+        contour = contour.result.error_if(contour, contour.result != ContourResult.successful)
+    return contour
 
 
 @eqx.filter_jit
 def _closed_contour(
-    camera, pieces, depth_guess, method, rtol, atol, max_steps, gap_tol, min_sensitivity, options
+    camera, pieces, depth_guess, method, solver, max_steps, gap_tol, min_sensitivity, options
 ):
     first_points = jnp.asarray(pieces[0][1], dtype=float)
     pixels = options.get("pixels", True)
@@ -147,7 +184,6 @@ def _closed_contour(
     def gap_vector(u, _):
         return closure(u)[0]
 
-    solver = optx.GaussNewton(rtol=rtol, atol=atol)
     sol = optx.least_squares(gap_vector, solver, jnp.ones(1), max_steps=max_steps, throw=False)
     u = sol.value
     start = start_of(u)
@@ -211,7 +247,8 @@ def conic_start(
 
     **Returns:**
 
-    A `ConicStart`; check `hit` and `fit.result == FitResult.successful`.
+    A `ConicStart`; check `hit` (and, with `throw=False` among the options, `fit.result ==
+    FitResult.successful`).
     """
     image_points = jnp.asarray(image_points, dtype=float)
     scene_points = jnp.asarray(scene_points, dtype=float)

@@ -5,14 +5,14 @@ with a unit normal `∇F / ‖∇F‖` and a ray intersection that returns the f
 """
 
 import abc
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._camera import _check_shape, _float_array, _is_concrete, unit
+from ._misc import check_shape, float_array, is_concrete, safe_sqrt, unit
 
 
 class MirrorOfRevolution(eqx.Module):
@@ -23,7 +23,7 @@ class MirrorOfRevolution(eqx.Module):
     """
 
     @abc.abstractmethod
-    def implicit(self, x: Float[Array, "3"]) -> Float[Array, ""]:
+    def implicit(self, x: Float[ArrayLike, "3"]) -> Float[Array, ""]:
         """The implicit function `F(x)`, zero on the surface.
 
         **Arguments:**
@@ -34,7 +34,7 @@ class MirrorOfRevolution(eqx.Module):
         """
 
     @abc.abstractmethod
-    def on_sheet(self, x: Float[Array, "3"]) -> Bool[Array, ""]:
+    def on_sheet(self, x: Float[ArrayLike, "3"]) -> Bool[Array, ""]:
         """Whether a point of the surface `F = 0` belongs to the mirror (its sheet, its rim).
 
         **Arguments:**
@@ -46,7 +46,7 @@ class MirrorOfRevolution(eqx.Module):
 
     @abc.abstractmethod
     def intersect(
-        self, origin: Float[Array, "3"], direction: Float[Array, "3"], *, t_min: float = 0.0
+        self, origin: Float[ArrayLike, "3"], direction: Float[ArrayLike, "3"], *, t_min: float = 0.0
     ) -> tuple[Float[Array, ""], Bool[Array, ""]]:
         """First intersection of the ray `origin + t direction`, `t > t_min`, with the mirror.
 
@@ -60,7 +60,7 @@ class MirrorOfRevolution(eqx.Module):
         meaningless when `hit` is false).
         """
 
-    def gradient(self, x: Float[Array, "3"]) -> Float[Array, "3"]:
+    def gradient(self, x: Float[ArrayLike, "3"]) -> Float[Array, "3"]:
         """`∇F(x)`.
 
         **Arguments:**
@@ -71,7 +71,7 @@ class MirrorOfRevolution(eqx.Module):
         """
         return jax.grad(self.implicit)(x)
 
-    def normal(self, x: Float[Array, "3"]) -> Float[Array, "3"]:
+    def normal(self, x: Float[ArrayLike, "3"]) -> Float[Array, "3"]:
         """The unit normal `∇F / ‖∇F‖` (pointing to the mirror's convex side for a camera below it).
 
         **Arguments:**
@@ -82,7 +82,7 @@ class MirrorOfRevolution(eqx.Module):
         """
         return unit(self.gradient(x))
 
-    def reflect(self, x: Float[Array, "3"], direction: Float[Array, "3"]) -> Float[Array, "3"]:
+    def reflect(self, x: Float[ArrayLike, "3"], direction: Float[ArrayLike, "3"]) -> Float[Array, "3"]:
         """Mirror a direction at the surface point `x`: `d − 2 ⟨N, d⟩ N` (the paper's [17]).
 
         **Arguments:**
@@ -100,7 +100,7 @@ def _quadratic_roots(a, b, c):
     """Both real roots of `a t² + b t + c`, numerically stable; `inf` for missing roots, never NaN."""
     disc = b * b - 4 * a * c
     real = disc >= 0
-    sqrt_disc = jnp.sqrt(jnp.where(real, disc, 0.0))
+    sqrt_disc = safe_sqrt(disc)
     q = -0.5 * (b + jnp.where(b >= 0, 1.0, -1.0) * sqrt_disc)
     inf = jnp.inf
     t1 = jnp.where(real & (a != 0), q / jnp.where(a != 0, a, 1.0), inf)
@@ -127,17 +127,17 @@ class Conic(MirrorOfRevolution):
     other way) raise `ValueError` when they are concrete.
     """
 
-    A: Float[Array, ""] = eqx.field(converter=_float_array)
-    B: Float[Array, ""] = eqx.field(converter=_float_array)
-    C: Float[Array, ""] = eqx.field(converter=_float_array)
+    A: Float[Array, ""] = eqx.field(converter=float_array)
+    B: Float[Array, ""] = eqx.field(converter=float_array)
+    C: Float[Array, ""] = eqx.field(converter=float_array)
     opening: int = eqx.field(static=True, default=1)
 
     def __check_init__(self):
         for name in ("A", "B", "C"):
-            _check_shape(name, getattr(self, name), ())
+            check_shape(name, getattr(self, name), ())
         if self.opening not in (1, -1):
             raise ValueError(f"opening must be +1 or -1, got {self.opening!r}")
-        if _is_concrete(self.A, self.B, self.C):
+        if is_concrete(self.A, self.B, self.C):
             self._classify()
 
     def _classify(self) -> str:
@@ -166,7 +166,7 @@ class Conic(MirrorOfRevolution):
     def kind(self) -> str:
         """`"sphere"`, `"ellipsoid"`, `"paraboloid"`, `"hyperboloid"` (two sheets) or `"hyperboloid of one
         sheet"`; needs concrete parameters."""
-        if not _is_concrete(self.A, self.B, self.C):
+        if not is_concrete(self.A, self.B, self.C):
             raise ValueError("Conic.kind needs concrete A, B, C (it was called under a JAX transformation)")
         return self._classify()
 
@@ -184,7 +184,7 @@ class Conic(MirrorOfRevolution):
 
         Raises `ValueError` for an oblate ellipsoid or a one-sheet hyperboloid, whose foci are circles.
         """
-        if _is_concrete(self.A, self.B, self.C):
+        if is_concrete(self.A, self.B, self.C):
             kind = self.kind
             if kind == "paraboloid":
                 # x3 = C/B − ρ²/B = vertex + ρ²/(4p), focal length p = −B/4.
@@ -199,7 +199,7 @@ class Conic(MirrorOfRevolution):
         A = jnp.where(self.A == 0, 1.0, self.A)
         K = self.C + self.B**2 / (4 * A)
         e2 = K / A - K
-        e = jnp.sqrt(jnp.where(e2 > 0, e2, 0.0))
+        e = safe_sqrt(e2)
         z0 = self.centre
         zeros = jnp.zeros(())
         return jnp.stack([jnp.stack([zeros, zeros, z0 - e]), jnp.stack([zeros, zeros, z0 + e])])
@@ -233,7 +233,7 @@ class Conic(MirrorOfRevolution):
 
         **Returns:** the `Conic` with `A = a²/b²`, `B = −2 A z0`, `C = a² − A z0²`.
         """
-        z0, a, b = (_float_array(v) for v in (centre, radial_semi_axis, axial_semi_axis))
+        z0, a, b = (float_array(v) for v in (centre, radial_semi_axis, axial_semi_axis))
         A = a**2 / b**2
         return cls(A, -2 * A * z0, a**2 - A * z0**2, opening=opening)
 
@@ -252,7 +252,7 @@ class Conic(MirrorOfRevolution):
 
         **Returns:** the `Conic` with `A = −b²/a²`, `B = −2 A z0`, `C = −b² − A z0²`.
         """
-        z0, a, b = (_float_array(v) for v in (centre, axial_semi_axis, radial_semi_axis))
+        z0, a, b = (float_array(v) for v in (centre, axial_semi_axis, radial_semi_axis))
         A = -(b**2) / a**2
         return cls(A, -2 * A * z0, -(b**2) - A * z0**2, opening=opening)
 
@@ -289,8 +289,8 @@ class Conic(MirrorOfRevolution):
 
         **Returns:** the `Conic` with `A = 0`, `B = −4p`, `C = −4p · vertex`.
         """
-        v, p = _float_array(vertex), _float_array(focal_length)
-        opening = -1 if _is_concrete(p) and p < 0 else 1
+        v, p = float_array(vertex), float_array(focal_length)
+        opening = -1 if is_concrete(p) and p < 0 else 1
         return cls(jnp.zeros_like(p), -4 * p, -4 * p * v, opening=opening)
 
     def implicit(self, x):
@@ -327,14 +327,22 @@ class Polynomial(eqx.Module):
     - `coefficients`: `(c0, c1, …)`, shape `(k,)`, `k ≥ 1`.
     """
 
-    coefficients: Float[Array, " k"] = eqx.field(converter=_float_array)
+    coefficients: Float[Array, " k"] = eqx.field(converter=float_array)
 
     def __check_init__(self):
         if self.coefficients.ndim != 1 or self.coefficients.shape[0] < 1:
             raise ValueError(f"coefficients must have shape (k,), k ≥ 1, got {self.coefficients.shape}")
 
-    def __call__(self, s: Float[Array, ""]) -> Float[Array, ""]:
+    def __call__(self, s: Float[ArrayLike, ""]) -> Float[Array, ""]:
         return jnp.polyval(self.coefficients[::-1], s)
+
+
+# Ray intersection with a RevolutionSurface: the default number of samples that bracket the first sign change
+# of F along the ray, and the bisections that then refine it (60 halve any bracket below float64's resolution).
+_BRACKET_SAMPLES = 64
+_BISECTIONS = 60
+# Profile samples over [0, radius²] that bound the surface's heights (the slab the ray is clipped to).
+_HEIGHT_SAMPLES = 65
 
 
 class RevolutionSurface(MirrorOfRevolution):
@@ -354,12 +362,12 @@ class RevolutionSurface(MirrorOfRevolution):
     """
 
     profile: Callable[[Float[Array, ""]], Float[Array, ""]]
-    radius: Float[Array, ""] = eqx.field(converter=_float_array)
-    samples: int = eqx.field(static=True, default=64)
+    radius: Float[Array, ""] = eqx.field(converter=float_array)
+    samples: int = eqx.field(static=True, default=_BRACKET_SAMPLES)
 
     def __check_init__(self):
-        _check_shape("radius", self.radius, ())
-        if _is_concrete(self.radius) and not self.radius > 0:
+        check_shape("radius", self.radius, ())
+        if is_concrete(self.radius) and not self.radius > 0:
             raise ValueError(f"radius must be positive, got {self.radius}")
         if not callable(self.profile):
             raise ValueError(f"profile must be callable, got {type(self.profile)}")
@@ -370,7 +378,9 @@ class RevolutionSurface(MirrorOfRevolution):
             raise ValueError(f"samples must be at least 2, got {self.samples}")
 
     @classmethod
-    def polynomial(cls, coefficients: ArrayLike, radius: ArrayLike) -> "RevolutionSurface":
+    def polynomial(
+        cls, coefficients: Float[ArrayLike, " k"] | Sequence[float], radius: Float[ArrayLike, ""]
+    ) -> "RevolutionSurface":
         """The mirror `x3 = c0 + c1 ρ² + c2 ρ⁴ + …`.
 
         **Arguments:**
@@ -389,7 +399,7 @@ class RevolutionSurface(MirrorOfRevolution):
         return x[0] ** 2 + x[1] ** 2 <= self.radius**2
 
     def _height_range(self):
-        s = jnp.linspace(0.0, 1.0, 65) * self.radius**2
+        s = jnp.linspace(0.0, 1.0, _HEIGHT_SAMPLES) * self.radius**2
         z = jax.vmap(self.profile)(s)
         pad = 0.1 * (jnp.max(z) - jnp.min(z)) + 1e-3 * self.radius
         return jnp.min(z) - pad, jnp.max(z) + pad
@@ -435,7 +445,7 @@ class RevolutionSurface(MirrorOfRevolution):
                 jnp.where(go_left, f_left, f_mid),
             )
 
-        left, right, _ = jax.lax.fori_loop(0, 60, bisect, (ts[k], ts[k + 1], Fs[k]))
+        left, right, _ = jax.lax.fori_loop(0, _BISECTIONS, bisect, (ts[k], ts[k + 1], Fs[k]))
         t = 0.5 * (left + right)
         hit = found & self.on_sheet(o + t * d)
         return jnp.where(hit, t, 0.0), hit

@@ -15,24 +15,13 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._camera import Camera
 from ._flow import savitzky_golay
+from ._misc import safe_norm, tiny
+from ._reflection import bisector
 from ._rk4 import rk4
-
-_TINY = 1e-300
-
-
-def _safe_norm(v: Float[Array, "... k"]) -> Float[Array, "..."]:
-    squared = jnp.sum(v * v, axis=-1)
-    positive = squared > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
-
-
-def _unit(v: Float[Array, "... k"]) -> Float[Array, "... k"]:
-    norm = _safe_norm(v)
-    return v / jnp.where(norm > 0, norm, 1.0)[..., None]
 
 
 def camera_ray(
-    m: Float[Array, "2"], m_dot: Float[Array, "2"], focal: Float[Array, ""]
+    m: Float[ArrayLike, "2"], m_dot: Float[ArrayLike, "2"], focal: Float[ArrayLike, ""]
 ) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
     """The unit camera ray `Vr = (m1, m2, f)/s` of an image point and its derivative along the curve.
 
@@ -55,7 +44,10 @@ def camera_ray(
 
 
 def paper_system(
-    m: Float[Array, "2"], m_dot: Float[Array, "2"], centre: Float[Array, "3"], focal: Float[Array, ""]
+    m: Float[ArrayLike, "2"],
+    m_dot: Float[ArrayLike, "2"],
+    centre: Float[ArrayLike, "3"],
+    focal: Float[ArrayLike, ""],
 ) -> tuple[Float[Array, "5 3"], Float[Array, "5 3"], Float[Array, "5"]]:
     """The paper's linear system `A ẋ = B x + φ` (its equations [8–11]), exactly as the note writes it.
 
@@ -103,31 +95,13 @@ def paper_system(
     return A, B, phi
 
 
-def specular_normal(
-    x: Float[Array, "3"], scene_point: Float[Array, "3"], centre: Float[Array, "3"]
-) -> Float[Array, "3"]:
-    """The mirror normal at `x` from the law of reflection: the unit bisector of the directions to `P` and `c`.
-
-    **Arguments:**
-
-    - `x`: the mirror point.
-    - `scene_point`: the scene point `P` it reflects.
-    - `centre`: the camera centre `c`.
-
-    **Returns:**
-
-    `N ∝ (P − x)/‖P − x‖ + (c − x)/‖c − x‖`, unit length (zero only in the degenerate case `P = c` direction).
-    """
-    return _unit(_unit(scene_point - x) + _unit(centre - x))
-
-
 def specular_system(
-    x: Float[Array, "3"],
-    m: Float[Array, "2"],
-    m_dot: Float[Array, "2"],
-    scene_point: Float[Array, "3"],
-    centre: Float[Array, "3"],
-    focal: Float[Array, ""],
+    x: Float[ArrayLike, "3"],
+    m: Float[ArrayLike, "2"],
+    m_dot: Float[ArrayLike, "2"],
+    scene_point: Float[ArrayLike, "3"],
+    centre: Float[ArrayLike, "3"],
+    focal: Float[ArrayLike, ""],
 ) -> tuple[Float[Array, "6 3"], Float[Array, "6"]]:
     """The corrected system: the paper's five rows plus the tangency row `Nᵀẋ = 0`, as `M ẋ = b`.
 
@@ -148,25 +122,25 @@ def specular_system(
     `(M, b)` of shapes `(6, 3)` and `(6,)`.
     """
     A, B, phi = paper_system(m, m_dot, centre, focal)
-    normal = specular_normal(x, scene_point, centre)
+    normal = bisector(x, scene_point, centre)
     rows = jnp.concatenate([A, normal[None, :]])
     rhs = jnp.concatenate([B @ x + phi, jnp.zeros((1,), dtype=phi.dtype)])
     # One scale per block, not per row: the first block is rank one (Vr V̇rᵀ), and scaling its rows one by one
     # would divide by Vr_k, which crosses zero wherever the image curve crosses an image axis.
     ray, ray_dot = camera_ray(m, m_dot, focal)
-    speed = _safe_norm(ray_dot)
+    speed = safe_norm(ray_dot)
     scale = jnp.concatenate(
-        [jnp.broadcast_to(speed, (3,)), 1.0 / _safe_norm(rows[3:5]), jnp.ones((1,), dtype=rows.dtype)]
+        [jnp.broadcast_to(speed, (3,)), 1.0 / safe_norm(rows[3:5]), jnp.ones((1,), dtype=rows.dtype)]
     )
     return rows * scale[:, None], rhs * scale
 
 
 def paper_velocity(
-    x: Float[Array, "3"],
-    m: Float[Array, "2"],
-    m_dot: Float[Array, "2"],
-    centre: Float[Array, "3"],
-    focal: Float[Array, ""],
+    x: Float[ArrayLike, "3"],
+    m: Float[ArrayLike, "2"],
+    m_dot: Float[ArrayLike, "2"],
+    centre: Float[ArrayLike, "3"],
+    focal: Float[ArrayLike, ""],
 ) -> Float[Array, "3"]:
     """The paper's step [12], `ẋ = A⁺(B x + φ)`: `(AᵀA)⁻¹Aᵀ` does not exist (rank 2), so the pseudo-inverse
     (the minimum-norm least-squares solution, orthogonal to the camera ray) stands in for it.
@@ -185,12 +159,12 @@ def paper_velocity(
 
 
 def specular_velocity(
-    x: Float[Array, "3"],
-    m: Float[Array, "2"],
-    m_dot: Float[Array, "2"],
-    scene_point: Float[Array, "3"],
-    centre: Float[Array, "3"],
-    focal: Float[Array, ""],
+    x: Float[ArrayLike, "3"],
+    m: Float[ArrayLike, "2"],
+    m_dot: Float[ArrayLike, "2"],
+    scene_point: Float[ArrayLike, "3"],
+    centre: Float[ArrayLike, "3"],
+    focal: Float[ArrayLike, ""],
 ) -> Float[Array, "3"]:
     """`ẋ` from the corrected 6×3 system by least squares (its 3×3 normal equations, solved in closed form).
 
@@ -214,12 +188,12 @@ def specular_velocity(
 
 
 def depth_velocity(
-    depth: Float[Array, ""],
-    m: Float[Array, "2"],
-    m_dot: Float[Array, "2"],
-    scene_point: Float[Array, "3"],
-    centre: Float[Array, "3"],
-    focal: Float[Array, ""],
+    depth: Float[ArrayLike, ""],
+    m: Float[ArrayLike, "2"],
+    m_dot: Float[ArrayLike, "2"],
+    scene_point: Float[ArrayLike, "3"],
+    centre: Float[ArrayLike, "3"],
+    focal: Float[ArrayLike, ""],
 ) -> Float[Array, ""]:
     """The scalar depth form of the corrected system: with `x = c + λ Vr`, `λ̇ = −λ⟨N, V̇r⟩/⟨N, Vr⟩`.
 
@@ -234,16 +208,16 @@ def depth_velocity(
     denominator is then guarded to stay finite, and `recover_curve` reports `⟨N, Vr⟩` as a diagnostic.
     """
     ray, ray_dot = camera_ray(m, m_dot, focal)
-    normal = specular_normal(centre + depth * ray, scene_point, centre)
+    normal = bisector(centre + depth * ray, scene_point, centre)
     cosine = jnp.dot(normal, ray)
-    safe = jnp.where(jnp.abs(cosine) > _TINY, cosine, _TINY)
+    safe = jnp.where(jnp.abs(cosine) > tiny(cosine), cosine, tiny(cosine))
     return -depth * jnp.dot(normal, ray_dot) / safe
 
 
 _METHODS = ("specular", "depth", "paper")
 
 
-def _cubic_weights(nodes: Float[Array, "4"], t: Float[Array, ""]) -> Float[Array, "4"]:
+def _cubic_weights(nodes: Float[ArrayLike, "4"], t: Float[ArrayLike, ""]) -> Float[Array, "4"]:
     differences = t - nodes
     weights = []
     for j in range(4):
@@ -350,7 +324,7 @@ def _diagnostics(method, data: _Samples, points, centre, focal, rank_rtol):
             matrix = specular_system(x, m, m_dot, scene_point, centre, focal)[0]
         sv = jnp.linalg.svd(matrix, compute_uv=False)
         ray, _ = camera_ray(m, m_dot, focal)
-        cosine = jnp.dot(specular_normal(x, scene_point, centre), ray)
+        cosine = jnp.dot(bisector(x, scene_point, centre), ray)
         return sv, cosine
 
     sv, cosine = jax.vmap(at)(data.m, data.m_dot, data.scene_points, jax.lax.stop_gradient(points))
@@ -450,10 +424,10 @@ def recover_curve(
     world = points @ camera.rotation.T
     if not diagnostics:
         return Recovery(
-            taus, world, _safe_norm(world - camera.centre[None, :]), None, None, None, None, method
+            taus, world, safe_norm(world - camera.centre[None, :]), None, None, None, None, method
         )
     sv, rank, condition, cosine = _diagnostics(method, data, points, centre, focal, rank_rtol)
-    depths = _safe_norm(world - camera.centre[None, :])
+    depths = safe_norm(world - camera.centre[None, :])
     return Recovery(taus, world, depths, sv, rank, condition, cosine, method)
 
 

@@ -20,21 +20,34 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._camera import Camera, _float_array, _is_concrete, safe_norm, unit
+from ._camera import Camera
 from ._mirrors import MirrorOfRevolution
+from ._misc import float_array, is_concrete, safe_norm, tiny, unit
 
-FOUND = 0
-"""Status: the reflection was found and its image point lies in the image."""
-NOT_VISIBLE = 1
-"""Status: a reflection exists but cannot be seen (off the mirror's sheet or rim, occluded, behind the camera,
-or the scene point is behind the mirror)."""
-OUTSIDE_IMAGE = 2
-"""Status: the reflection is visible but its image point falls outside the image."""
-NOT_CONVERGED = 3
-"""Status: Newton's method found no reflection point (the usual outcome when there is none facing the
-camera, as for most points hidden behind the mirror, or when no camera ray reaches the mirror)."""
+
+class ProjectionStatus(eqx.Enumeration):
+    """The status of each point of a `forward_project` (also exported as `jm.FOUND`, `jm.NOT_VISIBLE`,
+    `jm.OUTSIDE_IMAGE`, `jm.NOT_CONVERGED`). Compare with `==`: `projection.status == ProjectionStatus.found`
+    is a boolean array."""
+
+    found = "The reflection was found and its image point lies in the image."
+    not_visible = (
+        "A reflection exists but cannot be seen (off the mirror's sheet or rim, occluded, behind the camera, or "
+        "the scene point is behind the mirror)."
+    )
+    outside_image = "The reflection is visible but its image point falls outside the image."
+    not_converged = (
+        "The solver found no reflection point (the usual outcome when there is none facing the camera, as for "
+        "most points hidden behind the mirror, or when no camera ray reaches the mirror)."
+    )
+
+
+FOUND = ProjectionStatus.found
+NOT_VISIBLE = ProjectionStatus.not_visible
+OUTSIDE_IMAGE = ProjectionStatus.outside_image
+NOT_CONVERGED = ProjectionStatus.not_converged
 
 
 class Projection(eqx.Module):
@@ -47,8 +60,9 @@ class Projection(eqx.Module):
 
     - `mirror_points`: `(n, 3)`, the reflection points on the mirror.
     - `image_points`: `(n, 2)`, their metric image coordinates.
-    - `ok`: `(n,)`, `status == FOUND`.
-    - `status`: `(n,)`, one of `FOUND`, `NOT_VISIBLE`, `OUTSIDE_IMAGE`, `NOT_CONVERGED`.
+    - `ok`: `(n,)`, `status == ProjectionStatus.found`.
+    - `status`: a `ProjectionStatus` per point (`(n,)`): `found`, `not_visible`, `outside_image` or
+      `not_converged`.
     - `reflection_residual`: `(n,)`, `‖N × ĥ‖`, the sine of the angle between the normal and the bisector.
     - `surface_residual`: `(n,)`, `|F| / ‖∇F‖`, about the distance to the surface in metres.
     - `steps`: `(n,)`, Newton steps taken (search and polish together).
@@ -57,14 +71,14 @@ class Projection(eqx.Module):
     mirror_points: Float[Array, "n 3"]
     image_points: Float[Array, "n 2"]
     ok: Bool[Array, " n"]
-    status: Int[Array, " n"]
+    status: ProjectionStatus
     reflection_residual: Float[Array, " n"]
     surface_residual: Float[Array, " n"]
     steps: Int[Array, " n"]
 
 
 def bisector(
-    x: Float[Array, "3"], scene_point: Float[Array, "3"], centre: Float[Array, "3"]
+    x: Float[ArrayLike, "3"], scene_point: Float[ArrayLike, "3"], centre: Float[ArrayLike, "3"]
 ) -> Float[Array, "3"]:
     """The unit bisector of the directions from `x` to the scene point and to the camera centre.
 
@@ -83,9 +97,9 @@ def bisector(
 
 def reflection_residual(
     mirror: MirrorOfRevolution,
-    x: Float[Array, "3"],
-    scene_point: Float[Array, "3"],
-    centre: Float[Array, "3"],
+    x: Float[ArrayLike, "3"],
+    scene_point: Float[ArrayLike, "3"],
+    centre: Float[ArrayLike, "3"],
 ) -> Float[Array, "3"]:
     """The residual `r(x)` that `forward_project` drives to zero (see the module docstring).
 
@@ -104,6 +118,10 @@ def reflection_residual(
     scale = safe_norm(g) * safe_norm(x - centre)
     return n - jnp.dot(n, h) * h + mirror.implicit(x) / jnp.where(scale > 0, scale, 1.0) * h
 
+
+# forward_project's default solvers (tolerances in metres on the step; see its docstring).
+_NEWTON = optx.Newton(rtol=1e-12, atol=1e-14)
+_LEVENBERG_MARQUARDT = optx.LevenbergMarquardt(rtol=1e-12, atol=1e-14)
 
 # Points per batch of the initial-guess search: a batch's (points × grid) scores stay in cache.
 _GUESS_BATCH = 2048
@@ -128,12 +146,12 @@ def _guess_table(camera: Camera, mirror: MirrorOfRevolution, grid: int) -> _Gues
     return _GuessTable(points, jax.vmap(mirror.reflect)(points, rays), hit)
 
 
-def _initial_guess(table: _GuessTable, scene_point: Float[Array, "3"]) -> Float[Array, "3"]:
+def _initial_guess(table: _GuessTable, scene_point: Float[ArrayLike, "3"]) -> Float[Array, "3"]:
     """The grid mirror point whose reflected ray points most nearly at the scene point."""
     # Written with matrix-vector products so that batches of points become matrix products.
     along = table.reflected @ scene_point - jnp.sum(table.points * table.reflected, axis=1)
     dist2 = scene_point @ scene_point - 2 * (table.points @ scene_point) + jnp.sum(table.points**2, axis=1)
-    cosine = jnp.where(table.hit, along * jax.lax.rsqrt(jnp.maximum(dist2, 1e-300)), -jnp.inf)
+    cosine = jnp.where(table.hit, along * jax.lax.rsqrt(jnp.maximum(dist2, tiny(dist2))), -jnp.inf)
     # max, then the first index attaining it: much faster on CPU than argmax's variadic reduction.
     first = jnp.min(jnp.where(cosine == jnp.max(cosine), jnp.arange(cosine.shape[0]), cosine.shape[0] - 1))
     return table.points[first]
@@ -190,33 +208,29 @@ def _classify(camera, mirror, x, scene_point, converged):
     same_side = jnp.dot(n, scene_point - x) * jnp.dot(n, c - x) > 0
     visible = mirror.on_sheet(x) & (camera.depth(x) > 0) & unoccluded & unshadowed & same_side
     m = camera.project(x)
-    status = jnp.where(
-        ~converged,
-        NOT_CONVERGED,
-        jnp.where(~visible, NOT_VISIBLE, jnp.where(camera.in_image(m), FOUND, OUTSIDE_IMAGE)),
+    in_image = ProjectionStatus.where(camera.in_image(m), FOUND, OUTSIDE_IMAGE)
+    return ProjectionStatus.where(
+        ~converged, NOT_CONVERGED, ProjectionStatus.where(visible, in_image, NOT_VISIBLE)
     )
-    return status
 
 
 @eqx.filter_jit
-def _forward_project(camera, mirror, scene_points, table, *, rtol, atol, max_steps, fallback):
+def _forward_project(camera, mirror, scene_points, table, *, solver, fallback_solver, max_steps, fallback):
     n = scene_points.shape[0]
     guesses = jax.lax.map(lambda p: _initial_guess(table, p), scene_points, batch_size=_GUESS_BATCH)
-    newton = optx.Newton(rtol=rtol, atol=atol)
     search = jax.vmap(_search, in_axes=(None, None, None, 0, 0, None))
-    x, converged, steps = search(newton, camera, mirror, scene_points, guesses, max_steps)
+    x, converged, steps = search(solver, camera, mirror, scene_points, guesses, max_steps)
     if fallback > 0:
         # Newton diverges from poor starts (reflections grazing the rim); Levenberg–Marquardt is about three
         # times dearer but far more robust, so it re-solves only the (at most) k points Newton failed on.
         # (skipped when Newton failed nowhere.)
         k = min(n, math.ceil(fallback * n))
-        lm = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
 
         def retry_failed(state):
             x, converged, steps = state
             retry = jnp.argsort(converged)[:k]
             x_lm, converged_lm, steps_lm = search(
-                lm, camera, mirror, scene_points[retry], guesses[retry], max_steps
+                fallback_solver, camera, mirror, scene_points[retry], guesses[retry], max_steps
             )
             use = ~converged[retry] & converged_lm
             return (
@@ -229,14 +243,14 @@ def _forward_project(camera, mirror, scene_points, table, *, rtol, atol, max_ste
             jnp.all(converged), lambda state: state, retry_failed, (x, converged, steps)
         )
     polish = jax.vmap(_polish, in_axes=(None, None, None, 0, 0, 0, None))
-    x, converged, polish_steps = polish(newton, camera, mirror, scene_points, x, converged, max_steps)
+    x, converged, polish_steps = polish(solver, camera, mirror, scene_points, x, converged, max_steps)
 
     def report(x, scene_point, converged):
         status = _classify(camera, mirror, x, scene_point, converged)
         g = mirror.gradient(x)
         h = bisector(x, scene_point, camera.centre)
         sine = safe_norm(jnp.cross(unit(g), h))
-        off_surface = jnp.abs(mirror.implicit(x)) / jnp.maximum(safe_norm(g), 1e-300)
+        off_surface = jnp.abs(mirror.implicit(x)) / jnp.maximum(safe_norm(g), tiny(g))
         return camera.project(x), status, sine, off_surface
 
     m, status, sine, off_surface = jax.vmap(report)(x, scene_points, converged)
@@ -246,11 +260,11 @@ def _forward_project(camera, mirror, scene_points, table, *, rtol, atol, max_ste
 def forward_project(
     camera: Camera,
     mirror: MirrorOfRevolution,
-    scene_points: Float[Array, "n 3"],
+    scene_points: Float[ArrayLike, "n 3"],
     *,
     grid: int = 16,
-    rtol: float = 1e-12,
-    atol: float = 1e-14,
+    solver: optx.AbstractRootFinder = _NEWTON,
+    fallback_solver: optx.AbstractRootFinder | optx.AbstractLeastSquaresSolver = _LEVENBERG_MARQUARDT,
     max_steps: int = 32,
     fallback: float = 0.125,
 ) -> Projection:
@@ -268,16 +282,19 @@ def forward_project(
     - `mirror`: any `MirrorOfRevolution`.
     - `scene_points`: shape `(n, 3)`.
     - `grid`: rays per image side for the initial guess (static).
-    - `rtol`, `atol`: Newton's tolerances on the step (relative, absolute in metres); `atol` also bounds the
-      dimensionless residual.
+    - `solver`: the optimistix root finder of the search and of the differentiated polish (default Newton;
+      `rtol`, `atol` are its tolerances on the step, relative and absolute in metres; `atol` also bounds the
+      dimensionless residual).
+    - `fallback_solver`: the solver that re-solves, from the same start, the points where `solver` fails
+      (default Levenberg–Marquardt, about three times dearer than Newton but far more robust).
     - `max_steps`: the step limit of each solve (static).
-    - `fallback`: the fraction of the points (static, in [0, 1]) that may be re-solved with
-      Levenberg–Marquardt from the same start where Newton fails; 0 switches the fallback off.
+    - `fallback`: the fraction of the points (static, in [0, 1]) that may be re-solved with `fallback_solver`;
+      0 switches the fallback off.
 
     **Returns:** a `Projection`. Raises `ValueError` for badly shaped input, and, when called outside a JAX
     transformation, when no ray of the camera reaches the mirror.
     """
-    scene_points = _float_array(scene_points)
+    scene_points = float_array(scene_points)
     if scene_points.ndim != 2 or scene_points.shape[1] != 3:
         raise ValueError(f"scene_points must have shape (n, 3), got {scene_points.shape}")
     if grid < 1 or max_steps < 1:
@@ -285,11 +302,18 @@ def forward_project(
     if not 0 <= fallback <= 1:
         raise ValueError(f"fallback must be a fraction in [0, 1], got {fallback}")
     table = _guess_table(camera, mirror, grid)
-    if _is_concrete(table.hit) and not bool(jnp.any(table.hit)):
+    if is_concrete(table.hit) and not bool(jnp.any(table.hit)):
         raise ValueError(
             "no camera ray reaches the mirror: the mirror sheet does not face the camera (check the mirror's "
             "parameters and opening, and the camera's centre and rotation)"
         )
     return _forward_project(
-        camera, mirror, scene_points, table, rtol=rtol, atol=atol, max_steps=max_steps, fallback=fallback
+        camera,
+        mirror,
+        scene_points,
+        table,
+        solver=solver,
+        fallback_solver=fallback_solver,
+        max_steps=max_steps,
+        fallback=fallback,
     )

@@ -2,9 +2,14 @@ import os
 
 import jax
 import pytest
+from jaxtyping import install_import_hook
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+# Check every jaxtyping annotation of jaxmirror at run time (dtypes, shapes, and shape names consistent within a
+# call), before anything imports it.
+install_import_hook("jaxmirror", "beartype.beartype")
 
 import jaxmotion  # noqa: E402
 

@@ -100,7 +100,7 @@ def test_one_curve_on_the_axis_is_poorly_determined(rig):
     assert sd[0] > 1.0
     noisy = clean + 0.5 * jax.random.normal(jax.random.key(3), clean.shape)
     init = jm.Conic(mirror.A * 1.05, mirror.B * 1.01, mirror.C * 0.99)
-    calibration = jm.calibrate_conic(camera, noisy, scene, init=init)
+    calibration = jm.calibrate_conic(camera, noisy, scene, init=init, throw=False)
     assert calibration.result in (jm.FitResult.poorly_determined, jm.FitResult.nonlinear_max_steps_reached)
     # the flag comes from the estimate's own covariance, which agrees with the bound in order of magnitude
     assert calibration.relative_sd[0] > 0.5

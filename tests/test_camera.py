@@ -47,8 +47,8 @@ def test_ray_and_project_agree_with_pinhole_geometry():
 
 def test_in_image_uses_the_pixel_bounds():
     cam = _camera()
-    inside = [cam.pixel_to_metric(p) for p in ([0.0, 0.0], [999.0, 1039.0], [500.0, 3.0])]
-    outside = [cam.pixel_to_metric(p) for p in ([-1.0, 5.0], [1001.0, 5.0], [5.0, 1041.0])]
+    inside = [cam.pixel_to_metric(np.array(p)) for p in ([0.0, 0.0], [999.0, 1039.0], [500.0, 3.0])]
+    outside = [cam.pixel_to_metric(np.array(p)) for p in ([-1.0, 5.0], [1001.0, 5.0], [5.0, 1041.0])]
     assert all(bool(cam.in_image(m)) for m in inside)
     assert not any(bool(cam.in_image(m)) for m in outside)
     assert bool(jm.Camera(focal_length=8e-3).in_image(jnp.array([1.0, -1.0])))

@@ -12,6 +12,10 @@ import pytest
 
 import jaxmirror as jm
 
+# A misshaped argument raises our ValueError, or, where jaxtyping checks the annotations (as conftest.py
+# arranges), its TypeError; both name the parameter.
+_SHAPE_ERRORS = (ValueError, TypeError)
+
 N_POINTS = 10
 
 
@@ -62,9 +66,9 @@ def _perturbed_inits(mirror, count, seed):
 def _perturbed_fits(name, off_axis):
     camera, mirror, pixels, scene, _ = _data(name, off_axis)
     inits = _perturbed_inits(mirror, 100, seed=1)
-    fits = eqx.filter_vmap(lambda init: jm.conic_from_points(camera, pixels, scene, init=init, starts=0))(
-        inits
-    )
+    fits = eqx.filter_vmap(
+        lambda init: jm.conic_from_points(camera, pixels, scene, init=init, starts=0, throw=False)
+    )(inits)
     return inits, fits
 
 
@@ -128,9 +132,9 @@ def test_vmap_matches_single_fits():
     noisy = pixels + 0.3 * jax.random.normal(jax.random.key(2), pixels.shape)
     # as many starts as in test_perturbed_starts, so that the vmapped fit's compilation is shared
     inits = _perturbed_inits(mirror, 100, seed=3)
-    fits = eqx.filter_vmap(lambda init: jm.conic_from_points(camera, noisy, scene, init=init, starts=0))(
-        inits
-    )
+    fits = eqx.filter_vmap(
+        lambda init: jm.conic_from_points(camera, noisy, scene, init=init, starts=0, throw=False)
+    )(inits)
     for k in range(2):
         init = jax.tree.map(lambda a, k=k: a[k], inits)
         single = jm.conic_from_points(camera, noisy, scene, init=init, starts=0)
@@ -142,7 +146,7 @@ def test_coincident_points_are_rank_deficient():
     """Ten copies of one point: one reflection cannot fix three conic parameters."""
     camera, mirror, pixels, scene, _ = _data("ellipsoid", True)
     same = lambda a: jnp.broadcast_to(a[3], a.shape)
-    fit = jm.conic_from_points(camera, same(pixels), same(scene), init=mirror, starts=0)
+    fit = jm.conic_from_points(camera, same(pixels), same(scene), init=mirror, starts=0, throw=False)
     assert fit.result == jm.FitResult.rank_deficient
 
 
@@ -152,7 +156,7 @@ def test_too_few_points_raise():
         jm.conic_from_points(camera, pixels[:1], scene[:1])
     with pytest.raises(ValueError, match="exactly 3 points"):
         jm.conic_from_three_points(camera, pixels[:4], scene[:4])
-    with pytest.raises(ValueError, match="scene_points"):
+    with pytest.raises(_SHAPE_ERRORS, match="scene_points"):
         jm.conic_from_points(camera, pixels, scene[:5])
 
 
@@ -162,5 +166,5 @@ def test_scene_points_behind_the_mirror_are_not_a_success():
     x = projection.mirror_points
     normals = jax.vmap(mirror.normal)(x)
     behind = scene - 2 * jnp.sum((scene - x) * normals, axis=1, keepdims=True) * normals
-    fit = jm.conic_from_points(camera, pixels, behind, init=mirror, starts=0)
+    fit = jm.conic_from_points(camera, pixels, behind, init=mirror, starts=0, throw=False)
     assert fit.result != jm.FitResult.successful

@@ -5,6 +5,10 @@ import pytest
 
 import jaxmirror as jm
 
+# A misshaped argument raises our ValueError, or, where jaxtyping checks the annotations (as conftest.py
+# arranges), its TypeError; both name the parameter.
+_SHAPE_ERRORS = (ValueError, TypeError)
+
 N = 64  # the number of points in every projection here (the solver compiles once per mirror type)
 
 
@@ -61,7 +65,7 @@ def test_rig_curves_are_visible_well_inside_the_image(name):
         )
         all_taus = np.concatenate([taus, taus_seg + 2.0])
         cp = jm.project_curve(camera, mirror, curve, all_taus)
-        assert np.asarray(cp.ok).all(), np.asarray(cp.status)
+        assert np.asarray(cp.ok).all(), np.asarray(cp.status == jm.FOUND)
         uv = np.asarray(cp.image_points) / jm.rigs.PIXEL_PITCH + np.asarray(jm.rigs.PRINCIPAL_POINT)
         assert uv.min() > 200 and uv.max() < 1024 - 200
         np.testing.assert_allclose(cp.scene_points[: N // 2], jax.vmap(square)(jnp.asarray(taus)))
@@ -98,5 +102,5 @@ def test_invisible_curve_points_have_zero_flow_and_no_nan():
     assert ok.any()
     assert np.all(np.asarray(cp.image_flow)[~ok] == 0)
     assert bool(jnp.all(jnp.isfinite(cp.image_flow)) & jnp.all(jnp.isfinite(cp.image_points)))
-    with pytest.raises(ValueError, match="taus"):
+    with pytest.raises(_SHAPE_ERRORS, match="taus"):
         jm.project_curve(camera, mirror, seg, np.zeros((3, 2)))

@@ -58,5 +58,6 @@ def test_bad_window_raises():
         savitzky_golay(taus, taus, window=4, order=2)
     with pytest.raises(ValueError, match="window"):
         savitzky_golay(taus, taus, window=11, order=2)
-    with pytest.raises(ValueError, match="values"):
+    # a TypeError naming `values` where jaxtyping checks the annotation (as in the tests), else our ValueError
+    with pytest.raises((ValueError, TypeError), match="values"):
         savitzky_golay(taus, taus[:5], window=5, order=2)

@@ -7,6 +7,10 @@ import pytest
 import jaxmirror as jm
 from jaxmirror import rigs
 
+# A misshaped argument raises our ValueError, or, where jaxtyping checks the annotations (as conftest.py
+# arranges), its TypeError; both name the parameter.
+_SHAPE_ERRORS = (ValueError, TypeError)
+
 # Ground truth built backwards, independently of the recovery and of forward projection: pick an image curve,
 # intersect its camera rays with the mirror, reflect them with the mirror's own normal (d − 2⟨d, n⟩n), and put
 # the scene points some way along the reflected rays. The exact image flow is the derivative of the chosen
@@ -176,7 +180,7 @@ def test_closed_contour_converges_from_ten_percent_off():
     assert 0 < float(found.sensitivity) < 1
     # The paper's system closes at every depth: it cannot say where the contour starts, and says so.
     paper = jm.closed_contour_start(
-        camera, pieces, 1.1 * true_depth, method="paper", pixels=False, max_steps=10
+        camera, pieces, 1.1 * true_depth, method="paper", pixels=False, max_steps=10, throw=False
     )
     assert paper.result != jm.ContourResult.successful
     assert float(paper.sensitivity) < 1e-6
@@ -188,9 +192,9 @@ def test_bad_input_names_the_parameter():
     good = (camera, taus, jnp.zeros((10, 2)), jnp.ones((10, 3)), jnp.ones(3))
     with pytest.raises(ValueError, match="method"):
         jm.recover_curve(*good, method="rk45")
-    with pytest.raises(ValueError, match="image_points"):
+    with pytest.raises(_SHAPE_ERRORS, match="image_points"):
         jm.recover_curve(camera, taus, jnp.zeros((9, 2)), *good[3:])
-    with pytest.raises(ValueError, match="x0"):
+    with pytest.raises(_SHAPE_ERRORS, match="x0"):
         jm.recover_curve(*good[:4], jnp.ones(2))
-    with pytest.raises(ValueError, match="taus"):
+    with pytest.raises(_SHAPE_ERRORS, match="taus"):
         jm.recover_curve(camera, taus[:3], jnp.zeros((3, 2)), jnp.ones((3, 3)), jnp.ones(3))

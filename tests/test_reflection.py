@@ -7,6 +7,10 @@ from scipy.optimize import root
 
 import jaxmirror as jm
 
+# A misshaped argument raises our ValueError, or, where jaxtyping checks the annotations (as conftest.py
+# arranges), its TypeError; both name the parameter.
+_SHAPE_ERRORS = (ValueError, TypeError)
+
 N = 64  # every batch in this file has this many points, so the solver compiles once per mirror type
 RIGS = [(name, off) for name in jm.rigs.MIRRORS for off in (False, True)]
 
@@ -149,8 +153,8 @@ def test_invisible_points_are_flagged_never_nan():
     for i, p in hidden.items():
         scene[i] = p
     pr = jm.forward_project(camera, mirror, scene)
-    status = np.asarray(pr.status)
-    assert all(status[i] in (jm.NOT_VISIBLE, jm.NOT_CONVERGED) for i in hidden)
+    unseen = np.asarray((pr.status == jm.NOT_VISIBLE) | (pr.status == jm.NOT_CONVERGED))
+    assert all(unseen[i] for i in hidden)
     assert np.asarray(pr.ok)[len(hidden) :].all()
     for field in (pr.mirror_points, pr.image_points, pr.reflection_residual, pr.surface_residual):
         assert bool(jnp.all(jnp.isfinite(field)))
@@ -175,7 +179,8 @@ def test_points_outside_the_image_are_flagged():
     uv = np.asarray(wide.image_points) / 10e-6 + 60.0
     inside = np.all((uv >= 0) & (uv <= 1024), axis=1)
     assert 0 < inside.sum() < N
-    np.testing.assert_array_equal(np.asarray(narrow.status), np.where(inside, jm.FOUND, jm.OUTSIDE_IMAGE))
+    np.testing.assert_array_equal(np.asarray(narrow.status == jm.FOUND), inside)
+    np.testing.assert_array_equal(np.asarray(narrow.status == jm.OUTSIDE_IMAGE), ~inside)
     np.testing.assert_allclose(narrow.mirror_points, wide.mirror_points, atol=1e-13)
 
 
@@ -185,9 +190,9 @@ def test_no_mirror_facing_the_camera_and_bad_shapes_raise():
     with pytest.raises(ValueError, match="mirror sheet does not face the camera"):
         jm.forward_project(looking_down, mirror, _scene())
     camera, _ = jm.rigs.rig("sphere")
-    with pytest.raises(ValueError, match="scene_points"):
+    with pytest.raises(_SHAPE_ERRORS, match="scene_points"):
         jm.forward_project(camera, mirror, np.zeros(3))
-    with pytest.raises(ValueError, match="scene_points"):
+    with pytest.raises(_SHAPE_ERRORS, match="scene_points"):
         jm.forward_project(camera, mirror, np.zeros((4, 2)))
 
 

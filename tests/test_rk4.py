@@ -83,5 +83,6 @@ def test_jit_vmap_and_checkpoint_agree():
 def test_bad_configuration_raises():
     with pytest.raises(ValueError, match="steps"):
         rk4(linear_field, jnp.ones(2), jnp.linspace(0, 1, 3), jnp.asarray(M), steps=0)
-    with pytest.raises(ValueError, match="ts"):
+    # a TypeError naming `ts` where jaxtyping checks the annotation (as in the tests), else our ValueError
+    with pytest.raises((ValueError, TypeError), match="ts"):
         rk4(linear_field, jnp.ones(2), jnp.ones((2, 2)), jnp.asarray(M))

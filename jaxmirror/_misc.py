@@ -1,0 +1,128 @@
+"""The package's shared helpers: array conversion and checks, guarded norms and roots, the centred conic frame.
+
+Everything here sits below every other module of jaxmirror (it imports none of them).
+"""
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+
+def float_array(x: Any) -> Array:
+    """`x` as an array of the default floating dtype (float64 under x64).
+
+    `x` is anything `jnp.asarray` takes (nested tuples too: the fields that convert with this accept them)."""
+    return jnp.asarray(x, dtype=jnp.result_type(float))
+
+
+def is_concrete(*xs) -> bool:
+    """Whether none of `xs` is a tracer (so their values may be inspected at trace time)."""
+    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def all_finite(*xs) -> bool:
+    """Whether every concrete array among `xs` is finite (tracers pass: they are checked by value later)."""
+    return all(bool(jnp.all(jnp.isfinite(x))) for x in xs if is_concrete(x))
+
+
+def check_shape(name: str, x: Array, shape: tuple[int, ...]) -> None:
+    """Raise `ValueError` naming `name` unless `x.shape == shape`."""
+    if x.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {x.shape}")
+
+
+def tiny(x: ArrayLike) -> float:
+    """The smallest positive normal number of `x`'s floating dtype: the guard against division by zero."""
+    return float(jnp.finfo(jnp.result_type(x)).tiny)
+
+
+def safe_sqrt(x: Float[ArrayLike, "*shape"]) -> Float[Array, "*shape"]:
+    """`√x` for `x > 0`, and 0 (with zero gradient, not NaN or ∞) for `x ≤ 0`."""
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
+def safe_norm(v: Float[ArrayLike, "*batch k"], axis: int = -1) -> Float[Array, "*batch"]:
+    """Euclidean norm whose gradient is zero (not NaN) at the zero vector.
+
+    **Arguments:**
+
+    - `v`: the vectors.
+    - `axis`: the axis to reduce.
+
+    **Returns:** the norms.
+    """
+    return safe_sqrt(jnp.sum(v * v, axis=axis))
+
+
+def unit(v: Float[ArrayLike, "*batch k"]) -> Float[Array, "*batch k"]:
+    """`v / ‖v‖` along the last axis, and the zero vector (with zero gradient) for `v = 0`.
+
+    **Arguments:**
+
+    - `v`: vectors, the last axis their components.
+
+    **Returns:** the unit vectors along `v`.
+    """
+    n = safe_norm(v)
+    return v / jnp.where(n > 0, n, 1.0)[..., None]
+
+
+class CentredFrame(eqx.Module):
+    """The centred, dimensionless frame of a patch of mirror points, in which conic fits are solved.
+
+    A mirror patch a few centimetres across seen from several centimetres away has heights x3 that vary
+    little, so the columns x3², x3 and 1 of A, B and C are nearly parallel. Writing
+    `F = ρ² + A d² + B' d − C'` with `d = x3 − pivot` about the patch's mean height, and dividing lengths by
+    its RMS radius (`scale`), removes that: the unknowns are `(A, B'/ℓ, C'/ℓ²)`.
+
+    **Fields:**
+
+    - `pivot`: the mean height of the patch.
+    - `scale`: its RMS distance from the axis, ℓ (or 10⁻³ of its distance from the camera for a patch on the
+      axis).
+    """
+
+    pivot: Float[Array, ""]
+    scale: Float[Array, ""]
+
+    @classmethod
+    def of(cls, x: Float[ArrayLike, "n 3"], centre: Float[ArrayLike, "3"]) -> "CentredFrame":
+        """The frame of the mirror points `x` seen from the camera centre `centre` (carries no derivatives)."""
+        rms_radius = jnp.sqrt(jnp.mean(x[:, 0] ** 2 + x[:, 1] ** 2))
+        # A patch on the axis has no radius; the distance from the camera then sets the scale.
+        floor = 1e-3 * jnp.mean(safe_norm(x - centre[None, :]))
+        return jax.lax.stop_gradient(cls(jnp.mean(x[:, 2]), jnp.maximum(rms_radius, floor)))
+
+    def local(self, A, B, C) -> Float[Array, "3"]:
+        """`(A, B'/ℓ, C'/ℓ²)` of the conic `(A, B, C)`: the frame's unknowns."""
+        z, s = self.pivot, self.scale
+        return jnp.stack([A, (B + 2 * A * z) / s, (C - A * z**2 - B * z) / s**2])
+
+    def physical(self, u: Float[ArrayLike, "3"]) -> Float[Array, "3"]:
+        """`(A, B, C)` from the frame's unknowns `(A, B'/ℓ, C'/ℓ²)` (the inverse of `local`)."""
+        z, s = self.pivot, self.scale
+        A, local_B, local_C = u[0], u[1] * s, u[2] * s**2
+        return jnp.stack([A, local_B - 2 * A * z, local_C + local_B * z - A * z**2])
+
+
+def check_points(image_points, scene_points, minimum: int, name: str) -> tuple[Array, Array]:
+    """Image points `(n, 2)` and scene points `(n, 3)` as float arrays, `n >= minimum`; `ValueError` otherwise."""
+    image_points = float_array(image_points)
+    scene_points = float_array(scene_points)
+    if image_points.ndim != 2 or image_points.shape[1] != 2:
+        raise ValueError(f"{name}: `image_points` must have shape (n, 2), got {image_points.shape}")
+    if scene_points.shape != (image_points.shape[0], 3):
+        raise ValueError(
+            f"{name}: `scene_points` must have shape ({image_points.shape[0]}, 3) to match `image_points`, "
+            f"got {scene_points.shape}"
+        )
+    if image_points.shape[0] < minimum:
+        raise ValueError(
+            f"{name}: needs at least {minimum} points, got {image_points.shape[0]} (fewer equations than "
+            "unknowns)"
+        )
+    return image_points, scene_points
