@@ -1,13 +1,13 @@
 import jax
 import pytest
+from jaxtyping import install_import_hook
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
-# Check every jaxtyping annotation of jaxmotion at call time (beartype), for modules imported from here on.
-from jaxtyping import install_import_hook  # noqa: E402
-
-install_import_hook("jaxmotion", "beartype.beartype")
+# Check every jaxtyping annotation of both packages at call time (dtypes, shapes, and shape names consistent
+# within a call), before anything imports them.
+install_import_hook(["jaxmirror", "jaxmotion"], "beartype.beartype")
 
 import jaxmotion  # noqa: E402
 
