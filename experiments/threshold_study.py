@@ -10,7 +10,7 @@ transition distance (mean point-cloud distance, metres, over the transitions of 
 
 Ranges. The report's ranges are garbled in its text (its point-cloud threshold starts at 0.003 m, its momentum
 thresholds run 10-100 and 1.5-15 in its units, ten equal steps each). Ours come from the measured
-distributions (see `threshold_ranges`): the point-cloud threshold between the 2nd and 60th percentiles of the
+distributions (see `jaxmotion.threshold_ranges`): the point-cloud threshold between the 2nd and 60th percentiles of the
 point-cloud distance at its local minima, the momentum thresholds between the 10th and 90th percentiles of the
 momentum distances at those minima. The sweeps are the report's: the point-cloud threshold (10), linear
 times angular (100), and all three (1000).
@@ -25,77 +25,21 @@ import jaxmotion
 from experiments import _common
 
 RATE, WINDOW = 30.0, 10
-STEPS = 10
+STEPS = 10  # the report's ten thresholds per axis (--full: 1110 graphs per dataset)
+STEPS_DEFAULT = 6  # the default run: 258 graphs per dataset, the same ranges on a coarser grid
 KEPT = 0.25
 PC_LOW, PC_HIGH, MOMENTUM_LOW, MOMENTUM_HIGH = 0.02, 0.60, 0.10, 0.90
 CMU_CLIPS_QUICK, BANDAI_CLIPS_QUICK, STEPS_QUICK = 3, 4, 4
 
 
-def at_rate(motion):
-    """The clip at `RATE` fps. For an integer ratio (CMU's 120 fps) resampling keeps every n-th frame exactly,
-    so the frames are sliced rather than interpolated (`resample` compiles per clip length, which is slow)."""
-    ratio = motion.frame_rate / RATE
-    if abs(ratio - 1) < 1e-4:  # Bandai's frame time is 0.033333 s: 30.00003 fps
-        return motion
-    if abs(ratio - round(ratio)) > 1e-9:
-        return jaxmotion.resample(motion, RATE)
-    step = round(ratio)
-    translations = motion.joint_translations
-    return jaxmotion.Motion(
-        skeleton=motion.skeleton,
-        rotations=motion.rotations[::step],
-        root_translation=motion.root_translation[::step],
-        frame_rate=RATE,
-        joint_translations=None if translations is None else translations[::step],
-        name=motion.name,
-    )
-
-
 def load_clips(folder, pattern, limit):
-    return [at_rate(jaxmotion.load(p)) for p in sorted(folder.glob(pattern))[:limit]]
+    return [jaxmotion.at_rate(jaxmotion.load(p), RATE) for p in sorted(folder.glob(pattern))[:limit]]
 
 
 def build_database(motions):
-    """Database of the clips: kinematics and momentum of the concatenation, then the all-pairs kernels.
-
-    Kinematics and momentum run once on the concatenated clips (one compilation). Central differences are
-    wrong only at each clip's first and last frame, which no window's middle frame is.
-    """
-    source = jaxmotion.concatenate(motions)
-    positions = np.asarray(jaxmotion.forward_kinematics(source)[0])
-    mom = jaxmotion.momentum(source, jaxmotion.body_model(source.skeleton))
-    offsets = np.cumsum([m.num_frames for m in motions])[:-1]
-    split = lambda x: np.split(np.asarray(x), offsets)
-    db = jaxmotion.transition_database(
-        split(positions), split(mom.linear), split(mom.angular), window=WINDOW, dtype=jnp.float32
-    )
-    return source, db
-
-
-def threshold_ranges(db, steps):
-    """Ten (or `steps`) equal steps per distance, from its measured distribution.
-
-    Point cloud: between the 2nd and the 60th percentile of the point-cloud distance at its own local minima
-    (the candidates it can select). Momentum: between the 10th and the 90th percentile of each momentum
-    distance at those same point-cloud minima, since in the hybrid metric the momentum thresholds filter them.
-    """
-    allowed = np.asarray(db.allowed())
-    pc = np.asarray(db.point_cloud)
-    minima = np.asarray(jaxmotion.local_minima(pc, rows=db.clip, cols=db.clip)) & allowed
-    ranges = {"point_cloud": np.linspace(*np.quantile(pc[minima], [PC_LOW, PC_HIGH]), steps)}
-    for name in ("linear", "angular"):
-        d = np.asarray(getattr(db, name))[minima]
-        ranges[name] = np.linspace(*np.quantile(d, [MOMENTUM_LOW, MOMENTUM_HIGH]), steps)
-    return ranges
-
-
-def configurations(ranges):
-    pc, lin, ang = ranges["point_cloud"], ranges["linear"], ranges["angular"]
-    inf = np.inf
-    rows = [("point_cloud", t, inf, inf) for t in pc]
-    rows += [("momentum", inf, a, b) for a in lin for b in ang]
-    rows += [("hybrid", t, a, b) for t in pc for a in lin for b in ang]
-    return rows
+    """The clips' concatenation and database (`jaxmotion.clip_database`, float32 kernels)."""
+    lib = jaxmotion.clip_database(motions, window=WINDOW, dtype=jnp.float32)
+    return lib.motion, lib.database
 
 
 def spearman(x, y):
@@ -278,14 +222,20 @@ def plot(out, name, table, ranges):
     return figures
 
 
-def study(name, motions, out, quick):
+def study(name, motions, out, steps):
     start = time.perf_counter()
     _, db = build_database(motions)
     db.point_cloud.block_until_ready()
     db_seconds = time.perf_counter() - start
-    ranges = threshold_ranges(db, STEPS_QUICK if quick else STEPS)
-    rows = configurations(ranges)
-    thresholds = jaxmotion.Thresholds(*(np.array([r[k] for r in rows]) for k in (1, 2, 3)))
+    ranges = jaxmotion.threshold_ranges(
+        db,
+        steps,
+        point_cloud=(PC_LOW, PC_HIGH),
+        momentum=(MOMENTUM_LOW, MOMENTUM_HIGH),
+    )
+    grid = jaxmotion.report_configurations(ranges)
+    thresholds = grid.thresholds
+    rows = list(zip(grid.metric, grid.point_cloud, grid.linear, grid.angular, strict=True))
     start = time.perf_counter()
     result = jaxmotion.sweep(db, thresholds, progress=lambda it: _common.progress(it, desc=f"{name} sweep"))
     sweep_seconds = time.perf_counter() - start
@@ -323,17 +273,64 @@ def study(name, motions, out, quick):
     return table, ranges, timing
 
 
+def _write_summary(out, all_claims, timings, names, steps):
+    figure = lambda n, k: f"![{n} Fig. {k}]({n}_fig{k}.png)"
+    claims_table = []
+    for claim in dict.fromkeys(c["claim"] for c in all_claims):
+        row = {"claim (report Section 3.2)": claim}
+        for c in all_claims:
+            if c["claim"] == claim:
+                row["report"] = c["report"]
+                row[c["dataset"]] = round(c["ours"], 2)
+        claims_table.append(row)
+    sizes = ", ".join(f"{t['dataset']}: {t['clips']} clips, {t['frames']} frames" for t in timings)
+    _common.write_summary(
+        out,
+        "Threshold study: the report's Figures 4–10 (point cloud, momentum, hybrid)",
+        [
+            "Motion graphs built from the point-cloud, momentum and hybrid metrics over a sweep of thresholds "
+            f"({steps} per axis; the report uses 10, `--full`), on {sizes} at 30 fps. Each graph is pruned "
+            "to its largest strongly connected component; we measure its density and its average transition "
+            "distance (m). The report's claims for the hybrid metric are beside ours "
+            "(percent below the other metric; positive agrees with the report).",
+            _common.markdown_table(claims_table),
+            "### What differs and why\n\n"
+            "- *Threshold ranges.* The report's ranges are garbled in its text (its point-cloud threshold "
+            "starts at 0.003 m, its momentum ones run 10–100 and 1.5–15 in unstated units), so ours come from "
+            "the measured distance distributions (percentiles at the local minima). 'Lowest of each' and "
+            "'highest of each' depend on where a range ends, so those rows move with the ranges.\n"
+            "- *The 19 %.* In the report's Fig. 9 setting (momentum thresholds at their lowest) the hybrid "
+            "graph's average transition distance is below the point cloud's by about as much as the report "
+            "says, or more; at each metric's own lowest threshold the two nearly agree.\n"
+            "- *The 18.85 % and 70 % (density).* A pruned graph of a few nodes has a density near its maximum "
+            "(two nodes, two edges: 2), so the highest density over a sweep is set by tiny graphs; among graphs "
+            "that keep at least a quarter of the frames the hybrid is far sparser than momentum, as the "
+            "report says, but in our data it is not sparser than the point-cloud graph (the 18.85 % does not "
+            "reproduce).\n"
+            "- *The 97 %.* The hybrid's lowest average distance is well below momentum's (momentum alone does "
+            "not look at poses), by less than 97 %: the size of the gap follows the momentum thresholds' range, "
+            "which the report does not give legibly.",
+            "### Figures (CMU)\n\n" + " ".join(figure("cmu", k) for k in (4, 6, 9, 10)),
+            "### Figures (Bandai)\n\n" + " ".join(figure("bandai", k) for k in (4, 6, 9, 10)),
+            "Figures 5, 7 and 8: "
+            + ", ".join(f"[{n} Fig. {k}]({n}_fig{k}.png)" for n in names for k in (5, 7, 8))
+            + ". Tables: [claims.csv](claims.csv), [sweep.csv](sweep.csv), [timing.csv](timing.csv).",
+        ],
+    )
+
+
 def main(argv=None):
     args = _common.parse(_common.parser("threshold_study", __doc__.splitlines()[0]), argv)
     data = jaxmotion.mocap_dir(args.data)
     datasets = {
-        "cmu": (data / "cmu16", "*.amc", CMU_CLIPS_QUICK if args.quick else None),
-        "bandai": (data / "bandai-walk", "*.bvh", BANDAI_CLIPS_QUICK if args.quick else None),
+        "cmu": (data / "cmu16", "*.amc*", CMU_CLIPS_QUICK if args.quick else None),
+        "bandai": (data / "bandai-walk", "*.bvh*", BANDAI_CLIPS_QUICK if args.quick else None),
     }
     all_rows, all_claims, timings, ranges_out = [], [], [], {}
     for name, (folder, pattern, limit) in datasets.items():
         motions = load_clips(folder, pattern, limit)
-        table, ranges, timing = study(name, motions, args.out, args.quick)
+        steps = STEPS_QUICK if args.quick else STEPS if args.full else STEPS_DEFAULT
+        table, ranges, timing = study(name, motions, args.out, steps)
         plot(args.out, name, table, ranges)
         all_rows += table
         timings.append(timing)
@@ -348,6 +345,7 @@ def main(argv=None):
     print(f"{'dataset':<7}  {'claim':<{width}}  {'report':>11}  {'ours':>9}")
     for c in all_claims:
         print(f"{c['dataset']:<7}  {c['claim']:<{width}}  {c['report']:>11}  {c['ours']:>9.3f}")
+    _write_summary(args.out, all_claims, timings, list(datasets), steps)
     for t in timings:
         print(
             f"{t['dataset']}: {t['clips']} clips, {t['frames']} frames, database {t['database_seconds']:.1f} s, "

@@ -1,4 +1,7 @@
+import gzip
+import math
 import os
+import zlib
 
 
 class MotionFileError(ValueError):
@@ -17,3 +20,45 @@ class MotionFileError(ValueError):
         self.reason = reason
         where = self.path if line is None else f"{self.path}, line {line}"
         super().__init__(f"{where}: {reason}")
+
+
+_GZIP_MAGIC = b"\x1f\x8b"
+
+
+def read_text(path: str | os.PathLike) -> str:
+    """The text of a motion-capture file, gunzipped if it is gzip (by its magic bytes, whatever its name).
+
+    The one place the readers open files. Undecodable bytes become U+FFFD; an unreadable file or a broken
+    gzip stream raises `MotionFileError` naming the file.
+    """
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+        if data[:2] == _GZIP_MAGIC:
+            data = gzip.decompress(data)
+    except (OSError, EOFError, zlib.error) as error:
+        reason = getattr(error, "strerror", None) or error
+        raise MotionFileError(path, None, f"cannot read the file ({reason})") from error
+    return data.decode("utf-8", errors="replace")
+
+
+def read_text_lines(path: str | os.PathLike) -> list[str]:
+    """The lines of a text file (or its gzip), for the readers: any of LF, CRLF, CR."""
+    return read_text(path).replace("\r\n", "\n").replace("\r", "\n").split("\n")
+
+
+def plain_name(path: str | os.PathLike) -> str:
+    """The file's name without a trailing `.gz`: `16_11.amc.gz` -> `16_11.amc`."""
+    name = os.path.basename(path)
+    return name[:-3] if name.lower().endswith(".gz") else name
+
+
+def parse_number(path, line: int, token: str, what: str) -> float:
+    """`float(token)`, or a `MotionFileError` naming `what` if it is not a finite number."""
+    try:
+        value = float(token)
+    except ValueError:
+        raise MotionFileError(path, line, f"{what}: {token!r} is not a number") from None
+    if not math.isfinite(value):
+        raise MotionFileError(path, line, f"{what}: {token!r} is not a finite number")
+    return value

@@ -19,15 +19,15 @@ lengths of another performer, another frame rate. `load_library` makes them agre
 import os
 import pathlib
 from collections.abc import Sequence
-from typing import Literal
 
 import equinox as eqx
 import jax
 import numpy as np
 
-from ._kinematics import fold_root, resample
-from ._motion import Motion, Skeleton, load
-from ._synthesis import concatenate
+from ._clips import RATE_TOLERANCE, at_rate, concatenate, fold_root
+from ._errors import plain_name
+from ._io import load
+from ._motion import Motion, Skeleton
 
 _SUFFIXES = (".bvh", ".amc")
 
@@ -95,14 +95,18 @@ def _files(source) -> list[pathlib.Path]:
         folder = pathlib.Path(source)
         if not folder.is_dir():
             raise ValueError(f"load_library: {folder} is not a folder (pass a folder or a list of files)")
-        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in _SUFFIXES)
+        files = sorted(p for p in folder.iterdir() if _suffix(p) in _SUFFIXES)
         if not files:
-            raise ValueError(f"load_library: {folder} holds no .bvh or .amc file")
+            raise ValueError(f"load_library: {folder} holds no .bvh or .amc file (gzip or not)")
         return files
     files = [pathlib.Path(p) for p in source]
     if not files:
         raise ValueError("load_library: no files given")
     return files
+
+
+def _suffix(path: pathlib.Path) -> str:
+    return pathlib.Path(plain_name(path)).suffix.lower()  # walk_001.bvh.gz reads as .bvh
 
 
 def _host(motion: Motion) -> Motion:
@@ -226,28 +230,11 @@ def _retarget(motion: Motion, reference: Skeleton) -> Motion:
     )
 
 
-def _at_rate(motion: Motion, frame_rate: float) -> Motion:
-    ratio = motion.frame_rate / frame_rate
-    step = round(ratio)
-    # Relative 1e-4: Bandai's frame time 0.0333333 s is 30.00003 fps.
-    if step >= 1 and abs(ratio - step) < 1e-4 * ratio:
-        translations = motion.joint_translations
-        return Motion(
-            skeleton=motion.skeleton,
-            rotations=np.asarray(motion.rotations)[::step],
-            root_translation=np.asarray(motion.root_translation)[::step],
-            frame_rate=float(frame_rate),
-            joint_translations=None if translations is None else np.asarray(translations)[::step],
-            name=motion.name,
-        )
-    return _host(resample(motion, frame_rate))
-
-
 def load_library(
     source: str | os.PathLike | Sequence[str | os.PathLike | Motion],
     *,
-    bones: Literal["keep", "retarget"],
-    joints: Literal["same", "shared"] = "same",
+    bones: str,
+    joints: str = "same",
     frame_rate: float | None = None,
     reference: int | Skeleton = 0,
     skeleton: str | os.PathLike | Skeleton | None = None,
@@ -257,7 +244,7 @@ def load_library(
 
     **Arguments:**
 
-    - `source`: a folder (every `.bvh` and `.amc` file in it, sorted by name), or a list of files or of
+    - `source`: a folder (every `.bvh` and `.amc` file in it, gzip-compressed or not, sorted by name), or a list of files or of
         already loaded `Motion`s.
     - `bones`: required, the caller's choice. `"keep"`: every clip keeps its own bone lengths (positions exact;
         the point cloud compares clips as recorded, so performers of other sizes look farther apart).
@@ -291,7 +278,7 @@ def load_library(
         kw = dict(options, skeleton=skeleton) if skeleton is not None else dict(options)
         motions = []
         for path in _files(source):
-            kw_file = {k: v for k, v in kw.items() if path.suffix.lower() == ".amc" or k != "skeleton"}
+            kw_file = {k: v for k, v in kw.items() if _suffix(path) == ".amc" or k != "skeleton"}
             motions.append(_host(load(path, fold_static_root=False, **kw_file)))
     motions = [_fold_single_child_root(m) for m in motions]
     if isinstance(reference, Skeleton):
@@ -328,14 +315,14 @@ def load_library(
     motions = [_reorder(m, ref) for m in motions]
     if frame_rate is None:
         rates = sorted({m.frame_rate for m in motions})
-        if rates[-1] - rates[0] > 1e-4 * rates[-1]:
+        if rates[-1] - rates[0] > RATE_TOLERANCE * rates[-1]:
             raise ValueError(
                 f"load_library: the clips' frame rates differ ({rates[0]} to {rates[-1]}): pass `frame_rate=`"
             )
         frame_rate = motions[0].frame_rate
     if not float(frame_rate) > 0:
         raise ValueError(f"load_library: `frame_rate` must be positive, got {frame_rate}")
-    motions = [_at_rate(m, frame_rate) for m in motions]
+    motions = [_host(at_rate(m, frame_rate)) for m in motions]
     if bones == "retarget":
         motions = [_retarget(m, ref) for m in motions]
     return Library(

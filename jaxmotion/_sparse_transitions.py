@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jax.sharding import Mesh
-from jaxtyping import Array, ArrayLike, Bool, Float, Int
+from jaxtyping import ArrayLike, Bool, Float, Int
 
 from ._alignment import Alignment, safe_atan2
 from ._distances import (
@@ -136,11 +136,11 @@ def _window_fields(
 class _Extra(eqx.Module):
     """Per-window fields beside the point-cloud operands (the same padded layout, halo included)."""
 
-    clip: Int[Array, " n"]
-    leaves: Bool[Array, " n"]
-    arrives: Bool[Array, " n"]
-    linear: Float[Array, "n 3"]
-    angular: Float[Array, "n 3"]
+    clip: Int[ArrayLike, " n"]
+    leaves: Bool[ArrayLike, " n"]
+    arrives: Bool[ArrayLike, " n"]
+    linear: Float[ArrayLike, "n 3"]
+    angular: Float[ArrayLike, "n 3"]
 
 
 def _halo_tile(
@@ -397,9 +397,9 @@ def _check_clips(positions, linear_momentum, angular_momentum, window, caller) -
 
 
 def sparse_transitions(
-    positions: Sequence[Float[ArrayLike, "frames joints 3"]],
-    linear_momentum: Sequence[Float[ArrayLike, "frames 3"]],
-    angular_momentum: Sequence[Float[ArrayLike, "frames 3"]],
+    positions: Sequence[Float[ArrayLike, "_frames joints 3"]],
+    linear_momentum: Sequence[Float[ArrayLike, "_frames 3"]],
+    angular_momentum: Sequence[Float[ArrayLike, "_frames 3"]],
     thresholds: Thresholds,
     *,
     window: int,

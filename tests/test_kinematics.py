@@ -49,7 +49,10 @@ def test_rotation_log_exp_quaternion_against_scipy_and_finite_gradient_at_identi
 
 
 def test_forward_kinematics_matches_numpy_loop_and_vmaps(cmu_dir, bandai_dir):
-    for motion in (jaxmotion.load(cmu_dir / "16_12.amc"), jaxmotion.load(bandai_dir / "walk_giant_001.bvh")):
+    for motion in (
+        jaxmotion.load(cmu_dir / "16_12.amc.gz"),
+        jaxmotion.load(bandai_dir / "walk_giant_001.bvh.gz"),
+    ):
         short = jaxmotion.trim(motion, 10, 50)
         pos, ori = jaxmotion.forward_kinematics(short)
         ref_pos, ref_ori = numpy_fk(short.skeleton.parents, short.rotations, numpy_local_translations(short))
@@ -65,12 +68,17 @@ def test_forward_kinematics_matches_numpy_loop_and_vmaps(cmu_dir, bandai_dir):
 def test_clips_in_one_frame_bucket_share_a_compilation_and_match_the_numpy_loop_at_every_frame(
     cmu_dir, bandai_dir
 ):
-    from jaxmotion._kinematics import _forward_kinematics, _frame_bucket, _resample
+    from jaxmotion._clips import _resample
+    from jaxmotion._kinematics import _forward_kinematics
+    from jaxmotion._misc import frame_bucket as _frame_bucket
 
     # Powers of two from 64 up, by an independent formula; 70 and 101 frames are both padded to 128.
     for n in (1, 63, 64, 65, 70, 101, 128, 129, 580):
         assert _frame_bucket(n) == max(64, 2 ** int(np.ceil(np.log2(n))))
-    for motion in (jaxmotion.load(cmu_dir / "16_31.amc"), jaxmotion.load(bandai_dir / "walk_happy_002.bvh")):
+    for motion in (
+        jaxmotion.load(cmu_dir / "16_31.amc.gz"),
+        jaxmotion.load(bandai_dir / "walk_happy_002.bvh.gz"),
+    ):
         compilations = []
         for length in (70, 101):
             clip = jaxmotion.trim(motion, 3, 3 + length)
@@ -105,7 +113,7 @@ def test_clips_in_one_frame_bucket_share_a_compilation_and_match_the_numpy_loop_
 
 
 def test_trim_and_resample(cmu_dir):
-    motion = jaxmotion.trim(jaxmotion.load(cmu_dir / "16_15.amc"), 0, 41)
+    motion = jaxmotion.trim(jaxmotion.load(cmu_dir / "16_15.amc.gz"), 0, 41)
     assert jaxmotion.trim(motion, -5).num_frames == 5
     with pytest.raises(ValueError, match="start"):
         jaxmotion.trim(motion, 30, 10)
@@ -130,7 +138,7 @@ def test_trim_and_resample(cmu_dir):
 
 
 def test_fold_root_keeps_world_poses(bandai_dir):
-    raw = jaxmotion.trim(jaxmotion.read_bvh(bandai_dir / "walk_happy_001.bvh"), 0, 30)
+    raw = jaxmotion.trim(jaxmotion.read_bvh(bandai_dir / "walk_happy_001.bvh.gz"), 0, 30)
     # Give the root a real motion, so folding has something to compose.
     spin = jnp.asarray(Rotation.from_euler("y", np.linspace(0, 1, 30)[:, None]).as_matrix())
     moved = eqx.tree_at(
@@ -154,3 +162,28 @@ def test_types_name_the_bad_parameter():
         jaxmotion.Motion(skeleton, jnp.zeros((4, 2, 3, 3)), jnp.zeros((3, 3)), 30.0)
     with pytest.raises(ValueError, match="frame_rate"):
         jaxmotion.Motion(skeleton, jnp.zeros((4, 2, 3, 3)), jnp.zeros((4, 3)), 0.0)
+
+
+def test_at_rate_decimates_exactly_where_resample_would_and_resamples_otherwise():
+    rng = np.random.default_rng(3)
+    skeleton = jaxmotion.Skeleton(
+        names=("a", "b"), parents=(-1, 0), offsets=jnp.asarray(rng.normal(size=(2, 3)))
+    )
+    frames = 41
+    rotations = jaxmotion.rotation_exp(jnp.asarray(rng.normal(scale=0.3, size=(frames, 2, 3))))
+    root = jnp.asarray(rng.normal(size=(frames, 3)))
+    for rate, ratio in ((120.0, 4), (30.00003, 1), (60.00006, 2)):
+        motion = jaxmotion.Motion(skeleton, rotations, root, rate)
+        ours = jaxmotion.at_rate(motion, 30.0)
+        assert ours.frame_rate == 30.0
+        # Every ratio-th frame, exactly; `resample` at the same integer ratio interpolates to the same frames.
+        np.testing.assert_array_equal(ours.rotations, np.asarray(rotations)[::ratio])
+        np.testing.assert_array_equal(ours.root_translation, np.asarray(root)[::ratio])
+        reference = jaxmotion.resample(jaxmotion.Motion(skeleton, rotations, root, 30.0 * ratio), 30.0)
+        np.testing.assert_allclose(ours.rotations, reference.rotations, atol=1e-12)
+    # 29.97 fps is not 30 fps: a genuine resampling.
+    motion = jaxmotion.Motion(skeleton, rotations, root, 29.97)
+    ours = jaxmotion.at_rate(motion, 30.0)
+    reference = jaxmotion.resample(motion, 30.0)
+    assert ours.num_frames == reference.num_frames
+    np.testing.assert_allclose(ours.root_translation, reference.root_translation, atol=1e-12)

@@ -47,7 +47,7 @@ def permuted(motion, order):
 
 @pytest.fixture(scope="module")
 def bandai(bandai_dir):
-    paths = sorted(bandai_dir.glob("*.bvh"))[:2]
+    paths = sorted(bandai_dir.glob("*.bvh.gz"))[:2]
     return paths, [host(jaxmotion.load(p, fold_static_root=False)) for p in paths]
 
 
@@ -82,7 +82,7 @@ def test_moving_and_still_roots_fold_alike_and_exactly(bandai):
 
 
 def test_joints_matched_by_name_and_reordered(cmu_dir):
-    clip = host(jaxmotion.trim(jaxmotion.load(cmu_dir / "16_11.amc"), 0, 40))
+    clip = host(jaxmotion.trim(jaxmotion.load(cmu_dir / "16_11.amc.gz"), 0, 40))
     skeleton = clip.skeleton
 
     # A valid order (parents first) that lists the root's children in reverse: whole subtrees move.
@@ -101,7 +101,7 @@ def test_joints_matched_by_name_and_reordered(cmu_dir):
 
 
 def test_differing_joints_named_and_shared_joints_kept_exactly(cmu_dir):
-    clip = host(jaxmotion.trim(jaxmotion.load(cmu_dir / "16_11.amc"), 0, 40))
+    clip = host(jaxmotion.trim(jaxmotion.load(cmu_dir / "16_11.amc.gz"), 0, 40))
     names = clip.skeleton.names
     middle = "lowerback"  # between the root and the upper body: its children must absorb it
     lacking = _drop_joint(clip, clip.skeleton.index(middle))
@@ -116,7 +116,7 @@ def test_differing_joints_named_and_shared_joints_kept_exactly(cmu_dir):
 
 
 def test_bone_lengths_kept_per_clip_or_retargeted(cmu_dir):
-    clip = host(jaxmotion.trim(jaxmotion.load(cmu_dir / "16_11.amc"), 0, 40))
+    clip = host(jaxmotion.trim(jaxmotion.load(cmu_dir / "16_11.amc.gz"), 0, 40))
     scale = 1.1  # a taller performer: every bone 10 % longer, the same rotations
     taller = jaxmotion.Motion(
         skeleton=jaxmotion.Skeleton(
@@ -142,7 +142,7 @@ def test_bone_lengths_kept_per_clip_or_retargeted(cmu_dir):
 
 
 def test_common_frame_rate(cmu_dir):
-    clip = host(jaxmotion.trim(jaxmotion.load(cmu_dir / "16_11.amc"), 0, 81))
+    clip = host(jaxmotion.trim(jaxmotion.load(cmu_dir / "16_11.amc.gz"), 0, 81))
     assert clip.frame_rate == 120
     library = jaxmotion.load_library([clip], bones="keep", frame_rate=30.0)
     (quarter,) = library.clips
@@ -161,6 +161,6 @@ def test_folder_of_files(bandai, bandai_dir):
     assert len(library.clips) == 2 and library.skeleton.names[0] == "Hips"
     assert library.clip_frames == tuple(m.num_frames for m in motions)
     whole = jaxmotion.load_library(bandai_dir, bones="keep")
-    assert len(whole.clips) == len(list(bandai_dir.glob("*.bvh")))
+    assert len(whole.clips) == len(list(bandai_dir.glob("*.bvh.gz")))
     with pytest.raises(ValueError, match="bones"):
         jaxmotion.load_library(paths, bones="first")

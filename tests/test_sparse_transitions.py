@@ -17,7 +17,7 @@ METRICS = {
 @pytest.fixture(scope="module")
 def clips(cmu_dir):
     """Three CMU walks at 30 fps, positions and momenta per clip."""
-    files = [cmu_dir / f"{n}.amc" for n in ("16_11", "16_15", "16_21")]
+    files = [cmu_dir / f"{n}.amc.gz" for n in ("16_11", "16_15", "16_21")]
     library = jaxmotion.load_library(files, bones="keep", frame_rate=30.0)
     out = []
     for clip in library.clips:
@@ -31,7 +31,7 @@ def dense(database, thresholds):
     i, j = np.nonzero(np.asarray(jaxmotion.transition_mask(database, thresholds)))
     fields = {n: np.asarray(getattr(database, n))[i, j] for n in ("point_cloud", "linear", "angular")}
     fields["theta"], fields["x0"], fields["z0"] = (
-        np.asarray(getattr(database, n))[i, j] for n in ("theta", "x0", "z0")
+        np.asarray(getattr(database.alignment, n))[i, j] for n in ("theta", "x0", "z0")
     )
     fields["score"] = np.asarray(
         jaxmotion.normalised_distance(database.point_cloud, database.linear, database.angular, thresholds)

@@ -158,7 +158,7 @@ def test_transition_database_against_per_pair_loop(cmu_dir, heading_invariant):
     k = 5
     clips = []
     for name, first in (("16_11", 0), ("16_21", 40)):
-        motion = jaxmotion.trim(jaxmotion.load(cmu_dir / f"{name}.amc"), first, first + 100)
+        motion = jaxmotion.trim(jaxmotion.load(cmu_dir / f"{name}.amc.gz"), first, first + 100)
         positions, _ = jaxmotion.forward_kinematics(motion)
         body = jaxmotion.momentum(motion, jaxmotion.body_model(motion.skeleton))
         clips.append(tuple(np.asarray(x)[::4] for x in (positions, body.linear, body.angular)))
@@ -178,9 +178,9 @@ def test_transition_database_against_per_pair_loop(cmu_dir, heading_invariant):
             block = np.s_[offsets[a] : offsets[a + 1], offsets[b] : offsets[b + 1]]
             # Squared: the root turns rounding at a zero diagonal (1e-17 m²) into 1e-8 m.
             np.testing.assert_allclose(db.point_cloud[block] ** 2, d, rtol=1e-10, atol=1e-14)
-            np.testing.assert_allclose(db.theta[block], theta, atol=1e-10)
-            np.testing.assert_allclose(db.x0[block], x0, atol=1e-10)
-            np.testing.assert_allclose(db.z0[block], z0, atol=1e-10)
+            np.testing.assert_allclose(db.alignment.theta[block], theta, atol=1e-10)
+            np.testing.assert_allclose(db.alignment.x0[block], x0, atol=1e-10)
+            np.testing.assert_allclose(db.alignment.z0[block], z0, atol=1e-10)
             for got, va, vb in ((db.linear, la, lb), (db.angular, ma, mb)):
                 ua, ub = va[k // 2 : k // 2 + windows[a]], vb[k // 2 : k // 2 + windows[b]]
                 t = theta if heading_invariant else np.zeros_like(theta)
