@@ -16,6 +16,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 from jaxtyping import ArrayLike, Bool, Float, Int
 
+from ._sparse_transitions import TransitionSet
 from ._transitions import TransitionDatabase
 
 
@@ -154,36 +155,49 @@ def graph_from_transitions(
     )
 
 
-def motion_graph(database: TransitionDatabase, mask: Bool[ArrayLike, "w w"]) -> MotionGraph:
-    """The motion graph of a set of transitions of a database.
+def motion_graph(
+    transitions: TransitionDatabase | TransitionSet, mask: Bool[ArrayLike, "w w"] | None = None
+) -> MotionGraph:
+    """The motion graph of a set of transitions.
 
     **Arguments:**
 
-    - `database`: the window distances and layout.
-    - `mask`: which pairs `(i, j)` are transitions, e.g. `transition_mask(database, thresholds)`.
+    - `transitions`: a `TransitionDatabase` with a `mask`, or a `TransitionSet` (from `sparse_transitions`)
+        alone: the same graph where both hold the same transitions, built from the set without any W × W step.
+    - `mask`: with a database, which pairs `(i, j)` are transitions, e.g. `transition_mask(database,
+        thresholds)`; `None` with a set.
 
     **Returns:**
 
     The full (unpruned) `MotionGraph`.
     """
+    if isinstance(transitions, TransitionSet):
+        if mask is not None:
+            raise ValueError("motion_graph: a TransitionSet is its own transitions: pass no `mask`")
+        i, j = transitions.pairs[:, 0], transitions.pairs[:, 1]
+        return _graph_of_pairs(transitions, i, j, transitions.start, transitions.point_cloud)
+    if mask is None:
+        raise ValueError("motion_graph: a TransitionDatabase needs the `mask` of its transitions")
+    database = transitions
     mask = np.asarray(mask)
     w = database.clip.shape[0]
     if mask.shape != (w, w):
         raise ValueError(f"motion_graph: `mask` must have shape ({w}, {w}), got {mask.shape}")
     i, j = np.nonzero(mask)
-    return _graph_of_pairs(database, i, j, np.asarray(database.start), np.asarray(database.point_cloud))
+    point_cloud = np.asarray(database.point_cloud)
+    return _graph_of_pairs(database, i, j, np.asarray(database.start), point_cloud[i, j])
 
 
-def _graph_of_pairs(database: TransitionDatabase, i, j, start, point_cloud) -> MotionGraph:
-    """The graph of the database's transitions `(i[n], j[n])`, from host copies of its `start` and
-    `point_cloud` (taken once by a sweep that builds many graphs)."""
+def _graph_of_pairs(transitions, i, j, start, distance) -> MotionGraph:
+    """The graph of the transitions `(i[n], j[n])` of a database or set, from host copies of its window
+    `start`s and the transitions' point-cloud `distance`s (taken once by a sweep that builds many graphs)."""
     return graph_from_transitions(
-        database.clip_frames,
-        database.window,
+        transitions.clip_frames,
+        transitions.window,
         start[i],
-        start[j] + database.window,
+        start[j] + transitions.window,
         pairs=np.stack([i, j], axis=1),
-        distance=point_cloud[i, j],
+        distance=distance,
     )
 
 

@@ -6,7 +6,6 @@ The search here is greedy with a fixed look-ahead: at every node the first edge 
 
 from collections.abc import Sequence
 
-import jax
 import numpy as np
 from jaxtyping import Float
 
@@ -15,6 +14,7 @@ from ._clips import concatenate
 from ._graph import MotionGraph
 from ._misc import HORIZONTAL, out_edges
 from ._motion import Motion
+from ._sparse_transitions import TransitionSet
 from ._synthesis import Walk, _check_walk_graph, ease_weights
 from ._transitions import TransitionDatabase
 
@@ -27,7 +27,7 @@ class _PathSearch:
         # The root's floor position as a point at height 0: floor motions move it as they move the root.
         self.root = np.asarray(source.root_translation) * np.array([1.0, 0.0, 1.0])
         self.start = np.asarray(database.start)
-        self.align = jax.tree.map(np.asarray, database.alignment)
+        self.align = database.pair_alignments()
         self.alpha = np.asarray(ease_weights(database.window))
         self.k = database.window
         order, first = out_edges(graph.num_nodes, graph.edge_src)
@@ -64,7 +64,7 @@ class _PathSearch:
 
 def follow_path(
     graph: MotionGraph,
-    database: TransitionDatabase,
+    database: TransitionDatabase | TransitionSet,
     motions: Sequence[Motion] | Motion,
     path: Float[np.ndarray, "p 2"],
     *,

@@ -109,6 +109,30 @@ class TransitionSet(eqx.Module):
         """First frame of each clip in the concatenated frames, and the total, shape `(clips + 1,)`."""
         return np.concatenate([[0], np.cumsum(self.clip_frames)])
 
+    def pair_alignments(self) -> "PairAlignments":
+        """The transitions' alignments on the host, indexed by window pair (`[i, j]`) as
+        `TransitionDatabase.pair_alignments()` indexes its matrices: what synthesis and path search read."""
+        return PairAlignments(self.pairs, self.num_windows, jax.tree.map(np.asarray, self.alignment))
+
+
+class PairAlignments:
+    """Per-transition alignments looked up by window pair: `table[i, j]` is the `Alignment` of the transition
+    `(i, j)` (a binary search over the sorted pairs, O(log t)); a pair that is no transition raises
+    `KeyError`."""
+
+    def __init__(self, pairs: np.ndarray, windows: int, alignment: Alignment):
+        self._keys = pairs[:, 0].astype(np.int64) * windows + pairs[:, 1]
+        self._windows = windows
+        self._alignment = alignment
+
+    def __getitem__(self, index) -> Alignment:
+        i, j = index
+        key = int(i) * self._windows + int(j)
+        n = int(np.searchsorted(self._keys, key))
+        if n >= self._keys.shape[0] or self._keys[n] != key:
+            raise KeyError(f"windows ({int(i)}, {int(j)}) are not a transition of this set")
+        return self._alignment[n]
+
 
 def _window_fields(
     frames: tuple[int, ...], window: int, count: int, halo: int, p, ell

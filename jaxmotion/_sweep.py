@@ -130,7 +130,8 @@ def sweep(
             padded = np.resize(batch, 1 << int(np.ceil(np.log2(batch.size))))
             masks = np.asarray(sparse_transition_masks(values, tau[padded]))[:, : rows.size]
             for c, mask in zip(batch, masks, strict=False):
-                full = _graph_of_pairs(database, rows[mask], cols[mask], start, point_cloud)
+                i, j = rows[mask], cols[mask]
+                full = _graph_of_pairs(database, i, j, start, point_cloud[i, j])
                 pruned, pruning = prune(full)
                 out["candidates"][c] = full.num_transitions
                 out["nodes"][c] = pruned.num_nodes

@@ -26,6 +26,7 @@ from ._graph import MotionGraph
 from ._misc import out_edges
 from ._motion import Motion
 from ._rotations import matrix_to_quaternion, quaternion_to_matrix, slerp
+from ._sparse_transitions import TransitionSet
 from ._transitions import TransitionDatabase
 
 
@@ -132,12 +133,12 @@ class _Schedule(NamedTuple):
     blended: Bool[np.ndarray, " t"]
 
 
-def _schedule(graph: MotionGraph, database: TransitionDatabase, walk: Walk) -> _Schedule:
+def _schedule(graph: MotionGraph, database: TransitionDatabase | TransitionSet, walk: Walk) -> _Schedule:
     """Per output frame: source frames, blend weight, and the floor motions applied to A and to B."""
     k = database.window
     alpha = np.asarray(ease_weights(k))
     start = np.asarray(database.start)
-    align = jax.tree.map(np.asarray, database.alignment)
+    align = database.pair_alignments()
     transform = jax.tree.map(lambda x: np.asarray(x, dtype=np.float64), walk.transform)
     runs: list[_Schedule] = []
 
@@ -219,14 +220,18 @@ def blend_frames(
 
 
 def synthesize(
-    motions: Sequence[Motion] | Motion, database: TransitionDatabase, graph: MotionGraph, walk: Walk
+    motions: Sequence[Motion] | Motion,
+    database: TransitionDatabase | TransitionSet,
+    graph: MotionGraph,
+    walk: Walk,
 ) -> Synthesis:
     """Play a walk: node frames as recorded, transitions blended (aligned, eased, slerped).
 
     **Arguments:**
 
     - `motions`: the clips the database was built from, in its order (or them already `concatenate`d).
-    - `database`: the database (for the alignments of transitions).
+    - `database`: the database, or the `TransitionSet` the graph was built from (for the alignments of
+        transitions).
     - `graph`: the motion graph the walk is in.
     - `walk`: the walk.
 

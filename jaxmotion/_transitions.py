@@ -211,6 +211,11 @@ class TransitionDatabase(eqx.Module):
         """First frame of each clip in the concatenated frames, and the total, shape `(clips + 1,)`."""
         return np.concatenate([[0], np.cumsum(self.clip_frames)])
 
+    def pair_alignments(self) -> Alignment:
+        """The alignments on the host, indexed by window pair (`[i, j]`), as `TransitionSet.pair_alignments()`
+        looks its transitions up: what synthesis and path search read."""
+        return jax.tree.map(np.asarray, self.alignment)
+
     def allowed(self) -> Bool[Array, "w w"]:
         """Pairs that make a usable transition.
 
