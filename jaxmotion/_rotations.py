@@ -223,7 +223,9 @@ def slerp(
     q1 = jnp.where(dot[..., None] < 0, -q1, q1)
     dot = jnp.abs(dot)
     # Nearly equal quaternions: sin(θ) -> 0, where normalised linear interpolation is exact to rounding.
-    near = dot > 1 - _NEAR_QUATERNION
+    # In float32 `1 - 1e-9` rounds to 1: the floor is a few of the dtype's epsilons, else equal quaternions
+    # (dot exactly 1) divide 0 by 0.
+    near = dot > 1 - max(_NEAR_QUATERNION, 4 * float(jnp.finfo(dot.dtype).eps))
     theta = jnp.arccos(jnp.where(near, 0.0, jnp.clip(dot, -1.0, 1.0)))
     sin_theta = jnp.where(near, 1.0, jnp.sin(theta))
     w0 = jnp.where(near, 1 - alpha, jnp.sin((1 - alpha) * theta) / sin_theta)

@@ -137,6 +137,19 @@ def test_trim_and_resample(cmu_dir):
         jaxmotion.resample(motion, 0.0)
 
 
+def test_slerp_float32_of_equal_and_nearly_equal_quaternions():
+    # In float32 the dot product of equal unit quaternions rounds to exactly 1 (an arccos of 0, 0 / 0 without
+    # the dtype-aware floor): scipy's slerp, in float64, is the reference.
+    rotations = Rotation.from_rotvec([[0.3, -0.2, 0.1], [0.3, -0.2, 0.1 + 2e-4], [0.3, -0.2, 0.1]])
+    q = rotations.as_quat(scalar_first=True).astype(np.float32)
+    alpha = np.float32(0.25) * np.ones(2, np.float32)
+    out = np.asarray(jaxmotion.slerp(jnp.asarray(q[:2]), jnp.asarray(q[1:]), jnp.asarray(alpha)))
+    assert out.dtype == np.float32 and np.all(np.isfinite(out))
+    for n in range(2):
+        expect = Slerp([0.0, 1.0], rotations[n : n + 2])([0.25]).as_quat(scalar_first=True)[0]
+        np.testing.assert_allclose(np.abs(out[n] @ expect), 1.0, atol=1e-6)
+
+
 def test_fold_root_keeps_world_poses(bandai_dir):
     raw = jaxmotion.trim(jaxmotion.read_bvh(bandai_dir / "walk_happy_001.bvh.gz"), 0, 30)
     # Give the root a real motion, so folding has something to compose.
