@@ -18,6 +18,7 @@ and then the growth exponents of time and memory between consecutive sizes (`log
 import argparse
 import json
 import math
+import os
 import resource
 import subprocess
 import sys
@@ -73,42 +74,39 @@ def job(motions):
     """Kinematics, momentum, transitions, graph, pruning, density: the measured job."""
     import jaxmotion
 
-    source = jaxmotion.concatenate(motions)
+    library = jaxmotion.load_library(motions, bones="keep")
+    # One kinematics and one momentum call over the whole library (one compilation): momenta are central
+    # differences, wrong only at a clip's first and last frame, which are never a window's middle frame.
+    source = library.motion()
     positions = np.asarray(jaxmotion.forward_kinematics(source)[0])
-    mom = jaxmotion.momentum(source, jaxmotion.body_model(source.skeleton))
-    cut = np.cumsum([m.num_frames for m in motions])[:-1]
+    body = jaxmotion.momentum(source, jaxmotion.body_model(source.skeleton))
+    cut = np.cumsum(library.clip_frames)[:-1]
     split = lambda x: np.split(np.asarray(x), cut)
     transitions = jaxmotion.sparse_transitions(
         split(positions),
-        split(mom.linear),
-        split(mom.angular),
+        split(body.linear),
+        split(body.angular),
         jaxmotion.Thresholds(**THRESHOLDS),
         window=WINDOW,
     )
-    start = transitions.start
-    graph = jaxmotion.graph_from_transitions(
-        transitions.clip_frames,
-        WINDOW,
-        start[transitions.pairs[:, 0]],
-        start[transitions.pairs[:, 1]] + WINDOW,
-        pairs=transitions.pairs,
-        distance=transitions.point_cloud,
-    )
+    graph = jaxmotion.motion_graph(transitions)
     pruned, _ = jaxmotion.prune(graph)
     return transitions, pruned, jaxmotion.density(pruned), jaxmotion.average_transition_distance(pruned)
 
 
 def one(n_frames: int, data) -> dict:
     motions = library_motions(n_frames, data)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     transitions, pruned, density, distance = job(motions)
-    seconds = time.perf_counter() - start
+    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
     return dict(
         frames=sum(m.num_frames for m in motions),
         transitions=transitions.num_transitions,
         seconds=seconds,
+        cpu_seconds=cpu,
         peak_rss_mib=peak,
+        load=os.getloadavg()[0],
         nodes=pruned.num_nodes,
         density=density,
         average_distance=distance,
@@ -138,7 +136,7 @@ def main(argv=None):
         print(
             f"scale: frames={row['frames']} transitions={row['transitions']} seconds={row['seconds']:.1f} "
             f"peak_rss_mib={row['peak_rss_mib']:.0f}"
-            f"  (pruned graph: {row['nodes']} nodes, density {row['density']:.2e}, "
+            f"  (cpu {row['cpu_seconds']:.1f} s, load {row['load']:.1f}; pruned graph: {row['nodes']} nodes, density {row['density']:.2e}, "
             f"average transition distance {row['average_distance']:.4f} m)",
             flush=True,
         )
