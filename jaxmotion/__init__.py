@@ -4,6 +4,7 @@ jaxmotion loads BVH and ASF/AMC clips, computes whole-body momentum from a segme
 frame distances (Kovar's point cloud, momentum, hybrid), and builds, measures and learns motion graphs.
 """
 
+from . import _cache
 from ._alignment import Alignment as Alignment
 from ._alignment import floor_alignment as floor_alignment
 from ._alignment import rotate_y as rotate_y
@@ -19,6 +20,11 @@ from ._body import body_model as body_model
 from ._body import skeleton_bones as skeleton_bones
 from ._bvh import read_bvh as read_bvh
 from ._bvh import write_bvh as write_bvh
+from ._cache import CACHE_DIR_ENV_VAR as CACHE_DIR_ENV_VAR
+from ._cache import NO_CACHE_ENV_VAR as NO_CACHE_ENV_VAR
+from ._cache import cache_dir as cache_dir
+from ._cache import disable_compilation_cache as disable_compilation_cache
+from ._cache import enable_compilation_cache as enable_compilation_cache
 from ._clip_database import ClipDatabase as ClipDatabase
 from ._clip_database import clip_database as clip_database
 from ._clips import at_rate as at_rate
@@ -100,6 +106,9 @@ from .fitting import soft_transition_weights as soft_transition_weights
 from .fitting import top_transitions as top_transitions
 from .fitting import transition_cost as transition_cost
 from .fitting import uniform_weights as uniform_weights
+
+# JAX's persistent compilation cache in a user folder, unless JAXMOTION_NO_CACHE is set (see _cache.py).
+_cache.enable_at_import()
 
 # The distribution jax-diffphys's version; tests/test_foundation.py checks it against pyproject.toml.
 __version__ = "0.1.0"
