@@ -27,7 +27,7 @@ from jax import lax
 from jax.sharding import Mesh
 from jaxtyping import ArrayLike, Bool, Float, Int
 
-from ._alignment import Alignment
+from ._alignment import Alignment, safe_atan2
 from ._distances import (
     _Clip,
     _combine,
@@ -40,7 +40,6 @@ from ._distances import (
     _tile_sizes,
     _Weights,
 )
-from ._misc import safe_sqrt
 from ._sharding import device_count, map_row_blocks, row_blocks
 from ._transitions import _AFTER, _BEFORE, Thresholds, window_layout
 
@@ -168,40 +167,28 @@ class _Extra(eqx.Module):
     angular: Float[ArrayLike, "n 3"]
 
 
-def _turned_momentum_rows(pa, la, c, s, pb, lb, *, dt):
-    """`_momentum_rows` with B's momenta turned by the rotation of cosine `c` and sine `s` (per pair), given
-    as the point cloud's normalised cross terms: no trigonometry over the tile (θ is taken at the picks)."""
-    pa, la, pb, lb = (x.astype(dt) for x in (pa, la, pb, lb))
-
-    def distance(x, y):
-        (xx, xy, xz), (yx, yy, yz) = (x[:, d : d + 1] for d in range(3)), (y[None, :, d] for d in range(3))
-        yx, yz = c * yx + s * yz, c * yz - s * yx
-        return safe_sqrt((xx - yx) ** 2 + (xy - yy) ** 2 + (xz - yz) ** 2)
-
-    return distance(pa, pb), distance(la, lb)
-
-
 def _halo_tile(
     ta: _Clip, tb: _Clip, ea: _Extra, eb: _Extra, w: _Weights, *, k, dt, heading_invariant, symmetric
 ):
     """One tile with its halo: everything the minima and the picks need, computed once."""
     cos_term, sin_term, height, frame_a, frame_b = _cross_terms(ta, tb, w, k, dt)
     d = jnp.sqrt(_combine(ta.spread, tb.spread, cos_term, sin_term, height))
-    out = dict(point_cloud=d, cos_term=cos_term, sin_term=sin_term, frame_a=frame_a, frame_b=frame_b)
+    theta = safe_atan2(sin_term, cos_term)
+    out = dict(
+        point_cloud=d, cos_term=cos_term, sin_term=sin_term, theta=theta, frame_a=frame_a, frame_b=frame_b
+    )
     # Momenta are computed whatever the metric: the thresholds stay run-time values, so that one compilation
     # serves every metric and configuration.
-    if heading_invariant:
-        _, c, s = _rotation(cos_term, sin_term)
-        turned = functools.partial(_turned_momentum_rows, dt=dt)
-        out["linear"], out["angular"] = turned(ea.linear, ea.angular, c, s, eb.linear, eb.angular)
-    else:
-        out["linear"], out["angular"] = _momentum_rows(
-            ea.linear, ea.angular, None, eb.linear, eb.angular, dt=dt
-        )
+    rotation = theta if heading_invariant else None
+    out["linear"], out["angular"] = _momentum_rows(
+        ea.linear, ea.angular, rotation, eb.linear, eb.angular, dt=dt
+    )
     if symmetric and heading_invariant:
         # The transposed view (B's windows leaving, A's arriving, the inverse motion −θ), computed directly as
         # the dense path's mirrored matrices are.
-        out["linear_t"], out["angular_t"] = turned(eb.linear, eb.angular, c.T, -s.T, ea.linear, ea.angular)
+        out["linear_t"], out["angular_t"] = _momentum_rows(
+            eb.linear, eb.angular, -theta.T, ea.linear, ea.angular, dt=dt
+        )
     elif symmetric:
         # Raw distances are symmetric, bit for bit.
         out["linear_t"], out["angular_t"] = out["linear"].T, out["angular"].T
@@ -244,7 +231,7 @@ def _allowed(ea: _Extra, eb: _Extra, first_r, first_c, rows, cols, k):
     return ea.leaves[1:-1, None] & eb.arrives[None, 1:-1] & ~near, i, j
 
 
-def _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile, sign):
+def _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile):
     """The kept entries of a tile centre, padded to `per_tile`; their count, and the most in one row.
 
     Two stages of `top_k` on the entries' indices as float32 keys (exact below 2^24): each row's first
@@ -261,8 +248,6 @@ def _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile,
     picked = {name: x[1:-1, 1:-1][r, c] for name, x in fields.items()}
     ct, st = cos_term[1:-1, 1:-1][r, c], sin_term[1:-1, 1:-1][r, c]
     _, cos, sin = _rotation(ct, st)
-    # θ at the picks only; a transposed view's is the negated θ of its tile, as the dense path mirrors it.
-    picked["theta"] = sign * _rotation(ct, sign * st)[0]
     (local_p, origin_p), (local_q, origin_q) = at_p, at_q
     lp, lq = local_p[1:-1][r], local_q[1:-1][c]
     x0, z0 = _shift(
@@ -321,18 +306,18 @@ def _sparse_rows(
             r0, c0 = c0, r0
             d = t["point_cloud"].T
             lin, ang = t["linear_t"], t["angular_t"]
-            cos_term, sin_term, sign = t["cos_term"].T, -t["sin_term"].T, -1.0
+            theta, cos_term, sin_term = -t["theta"].T, t["cos_term"].T, -t["sin_term"].T
             at_p, at_q = t["frame_b"], t["frame_a"]
         else:
             d, lin, ang = t["point_cloud"], t["linear"], t["angular"]
-            cos_term, sin_term, sign = t["cos_term"], t["sin_term"], 1.0
+            theta, cos_term, sin_term = t["theta"], t["cos_term"], t["sin_term"]
             at_p, at_q = t["frame_a"], t["frame_b"]
         n, m = d.shape[0] - 2, d.shape[1] - 2
         s = _score(d, lin, ang, tau, dt)
         allowed, i, j = _allowed(xa, xb, r0, c0, n, m, k)
         keep = _minima(s, xa.clip, xb.clip, n, m) & (s[1:-1, 1:-1] <= 1) & allowed
-        fields = dict(point_cloud=d, linear=lin, angular=ang, score=s)
-        return _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile, sign)
+        fields = dict(point_cloud=d, linear=lin, angular=ang, score=s, theta=theta)
+        return _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile)
 
     def append(carry, found, keep=True):
         buffer, count, most = carry
