@@ -168,3 +168,90 @@ def test_walks_synthesis_paths_and_bvh_from_the_set_equal_the_dense_path(walks, 
     np.testing.assert_allclose(table[i, j].theta, np.asarray(database.alignment.theta)[i, j], atol=1e-12)
     with pytest.raises(KeyError, match="not a transition"):
         table[i, i]
+
+
+# A fresh process (XLA reads the device count when JAX starts): the set with `mesh=` over the CPU devices
+# against one device, both in float64; with two processes (argv: npz, port, process id) over jax.distributed.
+SHARDED = """
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+if len(sys.argv) > 2:
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(
+        coordinator_address=f"localhost:{sys.argv[2]}", num_processes=2, process_id=int(sys.argv[3])
+    )
+import jaxmotion
+data = np.load(sys.argv[1])
+clips = [[data[f"{n}{c}"] for c in range(3)] for n in ("x", "p", "l")]
+tau = jaxmotion.Thresholds(point_cloud=0.05, linear=30.0, angular=3.0)
+run = lambda mesh: jaxmotion.sparse_transitions(*clips, tau, window=10, dtype=jnp.float64, tile=48, mesh=mesh)
+mesh = jax.make_mesh((jax.device_count(),), ("rows",))
+with jax.default_device(jax.local_devices()[0]):
+    one = run(None)
+many = run(mesh)
+error = max(float(np.max(np.abs(getattr(many, n) - getattr(one, n)))) for n in ("point_cloud", "linear", "score"))
+error = max(error, float(np.max(np.abs(many.alignment.theta - one.alignment.theta))))
+print(json.dumps({"devices": jax.device_count(), "same_pairs": bool(np.array_equal(many.pairs, one.pairs)),
+                  "count": one.num_transitions, "error": error}))
+"""
+
+
+def test_mesh_of_four_devices_and_two_processes_give_the_same_transitions(clips, tmp_path):
+    import json
+    import os
+    import pathlib
+    import socket
+    import subprocess
+    import sys
+    import textwrap
+
+    x, p, ell = clips
+    np.savez(
+        tmp_path / "clips.npz",
+        **{f"{n}{c}": v[c] for n, v in zip("xpl", clips, strict=True) for c in range(3)},
+    )
+    script = tmp_path / "sharded.py"
+    script.write_text(textwrap.dedent(SHARDED))
+    # This checkout's jaxmotion first (the script's own folder would otherwise come before it).
+    repo = str(pathlib.Path(__file__).resolve().parent.parent)
+    env = dict(
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=4",
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=os.pathsep.join([repo, os.environ.get("PYTHONPATH", "")]),
+    )
+    out = subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "clips.npz")],
+        cwd=repo,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["devices"] == 4 and report["same_pairs"] and report["count"] > 50, report
+    assert report["error"] < 1e-12, report
+    # Two processes of two devices each: one global mesh of four, results gathered on every host.
+    with socket.socket() as probe:
+        probe.bind(("localhost", 0))
+        port = probe.getsockname()[1]
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    command = [sys.executable, str(script), str(tmp_path / "clips.npz"), str(port)]
+    workers = [
+        subprocess.Popen(
+            command + [str(i)],
+            cwd=repo,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    for worker in workers:
+        stdout, stderr = worker.communicate(timeout=600)
+        assert worker.returncode == 0, stderr[-3000:]
+        report = json.loads(stdout.strip().splitlines()[-1])
+        assert report["devices"] == 4 and report["same_pairs"] and report["error"] < 1e-12, report
