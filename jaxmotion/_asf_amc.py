@@ -6,7 +6,7 @@ import pathlib
 import jax
 import numpy as np
 
-from ._errors import MotionFileError, parse_number, plain_name, read_text_lines
+from ._errors import MotionFileError, check_reach, parse_number, plain_name, read_text_lines
 from ._motion import Motion, Skeleton
 from ._rotations import euler_to_matrix
 
@@ -21,7 +21,7 @@ class _Bone:
     line: int
     direction: list[float] | None = None
     length: float | None = None
-    axis: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    axis: list[float] | None = None
     axis_order: str = "XYZ"
     dofs: tuple[str, ...] = ()
 
@@ -45,12 +45,15 @@ def _axis_matrix(path, line: int, angles: list[float], order: str, degrees: bool
 
 
 def _parse_asf(path: str | os.PathLike, scale: float | None) -> _Asf:
+    if scale is not None and not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"read_asf: `scale` must be positive, got {scale}")
     lines = read_text_lines(path)
     stripped = [text.split("#", 1)[0].split() for text in lines]
     units = {"length": 1.0, "angle": "deg"}
+    units_line = None
     root = {"order": ("tx", "ty", "tz", "rx", "ry", "rz"), "axis": "XYZ", "position": [0.0] * 3}
     root["orientation"] = [0.0] * 3
-    root_axis_line = 1
+    root_axis_line = root_position_line = 1
     bones: dict[str, _Bone] = {}
     hierarchy: list[tuple[int, list[str]]] = []
     section, bone, n = None, None, 0
@@ -71,8 +74,12 @@ def _parse_asf(path: str | os.PathLike, scale: float | None) -> _Asf:
             for key, value in zip(fields[::2], fields[1::2], strict=False):
                 if key.lower() == "length":
                     units["length"] = parse_number(path, n, value, "units length")
-                    if units["length"] <= 0:
-                        raise MotionFileError(path, n, f"units length must be positive, found {value!r}")
+                    units_line = n
+                    # 1e-320 is positive, but metres per unit (0.0254 / length) would overflow to inf.
+                    if not (units["length"] > 0 and math.isfinite(_INCH / units["length"])):
+                        raise MotionFileError(
+                            path, n, f"units length must be positive with a finite scale, found {value!r}"
+                        )
                 elif key.lower() == "angle":
                     if value.lower() not in ("deg", "rad"):
                         raise MotionFileError(path, n, f"units angle must be deg or rad, found {value!r}")
@@ -94,6 +101,8 @@ def _parse_asf(path: str | os.PathLike, scale: float | None) -> _Asf:
                 if len(values) != 3:
                     raise MotionFileError(path, n, f"root {key} needs 3 numbers, found {len(values)}")
                 root[key] = [parse_number(path, n, v, f"root {key}") for v in values]
+                if key == "position":
+                    root_position_line = n
             else:
                 raise MotionFileError(path, n, f"unknown root entry {head!r}")
         elif section == "bonedata":
@@ -182,12 +191,26 @@ def _parse_asf(path: str | os.PathLike, scale: float | None) -> _Asf:
 
     index = {name: j for j, name in enumerate(order)}
     vectors = {"root": np.zeros(3)}
-    for name, b in bones.items():
-        vectors[name] = np.asarray(b.direction) * b.length * scale
-    offsets = np.stack(
-        [np.asarray(root["position"]) * scale] + [vectors[parent_of[name]] for name in order[1:]]
-    )
+    # Finite numbers can still overflow once scaled (a length of 1e300 in a file of small units).
+    where = f" (units length {units['length']!r}, line {units_line})" if units_line else ""
+    with np.errstate(over="ignore"):
+        for name, b in bones.items():
+            vectors[name] = np.asarray(b.direction) * b.length * scale
+            if not np.all(np.isfinite(vectors[name])):
+                raise MotionFileError(path, b.line, f"bone {name!r}: its length overflows in metres{where}")
+        position = np.asarray(root["position"]) * scale
+    if not np.all(np.isfinite(position)):
+        raise MotionFileError(path, root_position_line, f"root position overflows in metres{where}")
+    offsets = np.stack([position] + [vectors[parent_of[name]] for name in order[1:]])
     leaves = [name for name in order[1:] if not children.get(name)]
+    with np.errstate(over="ignore"):
+        reach = np.abs(offsets).sum() + sum(np.abs(vectors[name]).sum() for name in leaves)
+    if not np.isfinite(reach):
+        # Each bone is finite but the body is not: positions (sums of bones) would overflow.
+        longest = max(bones.values(), key=lambda b: b.length).line if bones else root_position_line
+        raise MotionFileError(
+            path, units_line or longest, f"the skeleton's extent overflows in metres{where}"
+        )
     axes = [_axis_matrix(path, root_axis_line, root["orientation"], root["axis"], degrees)]
     axes += [
         _axis_matrix(path, bones[name].line, bones[name].axis, bones[name].axis_order, degrees)
@@ -211,6 +234,9 @@ def _check_bone(path, bone: _Bone, bones: dict[str, _Bone]) -> None:
         raise MotionFileError(path, bone.line, f"bone {bone.name!r} is defined twice")
     if bone.direction is None or bone.length is None:
         raise MotionFileError(path, bone.line, f"bone {bone.name!r} needs a direction and a length")
+    if bone.axis is None:
+        # No default: a missing `axis` would silently read as `0 0 0 XYZ`, a different rest frame.
+        raise MotionFileError(path, bone.line, f"bone {bone.name!r} has no 'axis' line")
     norm = math.sqrt(sum(d * d for d in bone.direction))
     if bone.length < 0 or (norm == 0 and bone.length > 0):
         raise MotionFileError(path, bone.line, f"bone {bone.name!r} has a bad direction or length")
@@ -286,7 +312,8 @@ def read_amc(
             elif head.upper() == ":DEGREES":
                 degrees = True
             continue
-        if len(fields) == 1 and head.isdigit():
+        # ASCII digits only: `str.isdigit` also accepts superscripts ("²"), which `int` rejects.
+        if len(fields) == 1 and head.isascii() and head.isdigit():
             number = int(head)
             if frame_number is not None and number != frame_number + 1:
                 raise MotionFileError(path, n, f"frame {number} follows frame {frame_number}")
@@ -312,7 +339,7 @@ def read_amc(
     if not frames:
         raise MotionFileError(path, len(lines), "no frames")
     _check_frame(path, frames[-1], frame_lines[-1], width)
-    return _motion_from_frames(asf, frames, frame_rate, degrees, plain_name(path))
+    return _motion_from_frames(asf, frames, frame_rate, degrees, plain_name(path), path, frame_lines)
 
 
 def _check_frame(path, frame: dict, line: int, width: dict[str, int]) -> None:
@@ -321,7 +348,7 @@ def _check_frame(path, frame: dict, line: int, width: dict[str, int]) -> None:
         raise MotionFileError(path, line, f"frame has no values for {', '.join(missing)}")
 
 
-def _motion_from_frames(asf: _Asf, frames, frame_rate, degrees, name) -> Motion:
+def _motion_from_frames(asf: _Asf, frames, frame_rate, degrees, name, path, frame_lines) -> Motion:
     sk = asf.skeleton
     num_frames = len(frames)
     rotations = np.broadcast_to(np.eye(3), (num_frames, sk.num_joints, 3, 3)).copy()
@@ -333,7 +360,8 @@ def _motion_from_frames(asf: _Asf, frames, frame_rate, degrees, name) -> Motion:
         rotation_dofs = [k for k, d in enumerate(dofs) if d in _ROTATION_DOFS]
         for k, d in enumerate(dofs):
             if d in _TRANSLATION_DOFS:
-                root_translation[:, _TRANSLATION_DOFS.index(d)] = values[:, k] * asf.scale
+                with np.errstate(over="ignore"):  # overflow is reported below, by `check_reach`
+                    root_translation[:, _TRANSLATION_DOFS.index(d)] = values[:, k] * asf.scale
         if not rotation_dofs:
             continue
         angles = values[:, rotation_dofs]
@@ -343,6 +371,14 @@ def _motion_from_frames(asf: _Asf, frames, frame_rate, degrees, name) -> Motion:
         m = euler_to_matrix(angles[:, ::-1], order[::-1])
         c = asf.axes[joint]
         rotations[:, joint] = c @ m @ c.T
+    local = np.concatenate(
+        [
+            root_translation[:, None],
+            np.broadcast_to(np.asarray(sk.offsets)[None, 1:], (num_frames, sk.num_joints - 1, 3)),
+        ],
+        axis=1,
+    )
+    check_reach(path, local, np.asarray(sk.end_site_offsets), frame_lines)
     return Motion(
         skeleton=sk,
         rotations=jax.device_put(rotations),

@@ -5,7 +5,7 @@ import pathlib
 import jax
 import numpy as np
 
-from ._errors import MotionFileError, parse_number, plain_name, read_text_lines
+from ._errors import MotionFileError, check_reach, parse_count, parse_number, plain_name, read_text_lines
 from ._motion import POSITION_CHANNELS, ROTATION_CHANNELS, Motion, Skeleton
 from ._rotations import euler_to_matrix, matrix_to_euler
 
@@ -85,11 +85,8 @@ def read_bvh(path: str | os.PathLike, *, scale: float = 0.01) -> Motion:
         if tokens.pos < len(tokens.items) and tokens.items[tokens.pos][0].upper() == "CHANNELS":
             tokens.next("CHANNELS")
             count_tok, count_line = tokens.next("a channel count")
-            if not count_tok.isdigit():
-                raise MotionFileError(
-                    path, count_line, f"channel count of {name}: {count_tok!r} is not a count"
-                )
-            layout = tuple(_channel(tokens, name) for _ in range(int(count_tok)))
+            count = parse_count(path, count_line, count_tok, f"channel count of {name}")
+            layout = tuple(_channel(tokens, name) for _ in range(count))
             if len(set(layout)) != len(layout):
                 raise MotionFileError(path, count_line, f"joint {name} lists a channel twice: {layout}")
             channel_lines.append(count_line)
@@ -125,7 +122,9 @@ def read_bvh(path: str | os.PathLike, *, scale: float = 0.01) -> Motion:
         tok, line = tokens.items[tokens.pos]
         raise MotionFileError(path, line, f"unexpected {tok!r} after the hierarchy (one ROOT per file)")
 
-    num_frames, frame_time, data = _read_frames(path, lines, motion_line + 1, sum(len(c) for c in channels))
+    num_frames, frame_time, data, row_lines = _read_frames(
+        path, lines, motion_line + 1, sum(len(c) for c in channels)
+    )
     skeleton = Skeleton(
         names=tuple(names),
         parents=tuple(parents),
@@ -134,7 +133,7 @@ def read_bvh(path: str | os.PathLike, *, scale: float = 0.01) -> Motion:
         end_site_offsets=jax.device_put(np.array(end_offsets, dtype=float).reshape(-1, 3) * scale),
         channels=tuple(channels),
     )
-    return _motion_from_channels(skeleton, data, frame_time, scale, plain_name(path))
+    return _motion_from_channels(skeleton, data, frame_time, scale, plain_name(path), path, row_lines)
 
 
 def _channel(tokens: _Tokens, joint: str) -> str:
@@ -163,15 +162,16 @@ def _header_value(path, lines: list[str], n: int, keyword: str) -> tuple[str, in
     return value.strip(), n
 
 
-def _read_frames(path, lines: list[str], n: int, width: int) -> tuple[int, float, np.ndarray]:
+def _read_frames(path, lines: list[str], n: int, width: int) -> tuple[int, float, np.ndarray, list[int]]:
     count_text, n = _header_value(path, lines, n, "Frames")
-    if not count_text.isdigit() or int(count_text) == 0:
-        raise MotionFileError(path, n + 1, f"'Frames:' must be a positive count, found {count_text!r}")
-    num_frames = int(count_text)
+    num_frames = parse_count(path, n + 1, count_text, "'Frames:'", positive=True)
     time_text, n = _header_value(path, lines, n + 1, "Frame Time")
     frame_time = parse_number(path, n + 1, time_text, "Frame Time")
-    if frame_time <= 0:
-        raise MotionFileError(path, n + 1, f"'Frame Time:' must be positive, found {time_text!r}")
+    # A frame time so small that its rate overflows (1e-320 s) would give `frame_rate = inf`.
+    if not (frame_time > 0 and math.isfinite(1.0 / frame_time)):
+        raise MotionFileError(
+            path, n + 1, f"'Frame Time:' must be positive with a finite frame rate, found {time_text!r}"
+        )
     rows, row_lines = [], []
     for m in range(n + 1, len(lines)):
         fields = lines[m].split()
@@ -200,10 +200,12 @@ def _read_frames(path, lines: list[str], n: int, width: int) -> tuple[int, float
         for fields, line in zip(rows, row_lines, strict=False):
             for tok in fields:
                 parse_number(path, line, tok, "frame value")
-    return num_frames, frame_time, data
+    return num_frames, frame_time, data, row_lines
 
 
-def _motion_from_channels(skeleton: Skeleton, data: np.ndarray, frame_time: float, scale: float, name: str):
+def _motion_from_channels(
+    skeleton: Skeleton, data: np.ndarray, frame_time: float, scale: float, name: str, path, row_lines
+):
     num_frames, num_joints = data.shape[0], skeleton.num_joints
     offsets = np.asarray(skeleton.offsets)
     translations = np.broadcast_to(offsets, (num_frames, num_joints, 3)).copy()
@@ -214,7 +216,8 @@ def _motion_from_channels(skeleton: Skeleton, data: np.ndarray, frame_time: floa
         rotation_columns, order = [], ""
         for k, channel in enumerate(layout):
             if channel in POSITION_CHANNELS:
-                translations[:, joint, POSITION_CHANNELS.index(channel)] = data[:, column + k] * scale
+                with np.errstate(over="ignore"):  # overflow is reported below, by `check_reach`
+                    translations[:, joint, POSITION_CHANNELS.index(channel)] = data[:, column + k] * scale
                 animated |= joint > 0
             else:
                 rotation_columns.append(column + k)
@@ -222,6 +225,7 @@ def _motion_from_channels(skeleton: Skeleton, data: np.ndarray, frame_time: floa
         if order:
             by_order.setdefault(order, []).append((joint, rotation_columns))
         column += len(layout)
+    check_reach(path, translations, np.asarray(skeleton.end_site_offsets), row_lines)
     # One batched conversion per distinct rotation order.
     for order, entries in by_order.items():
         joints = [j for j, _ in entries]
@@ -284,11 +288,13 @@ def write_bvh(
 
     **Returns:**
 
-    The path written.
+    The path written. A motion or skeleton holding a non-finite number raises `ValueError` naming the field
+    and frame (the file would not read back).
     """
     if not (math.isfinite(scale) and scale > 0):
         raise ValueError(f"write_bvh: `scale` must be positive, got {scale}")
     skeleton = motion.skeleton
+    _check_finite(motion)
     # On host arrays: eager JAX would compile the assembly anew for every clip length.
     translations = jax.tree_util.tree_map(np.asarray, motion).local_translations() / scale
     moving = _moving_joints(translations)
@@ -335,6 +341,31 @@ def write_bvh(
     path = pathlib.Path(path)
     path.write_text("\n".join(out) + "\n")
     return path
+
+
+def _check_finite(motion: Motion) -> None:
+    """`ValueError` naming the field, and the frame, of the first non-finite number: the file would be
+    unreadable (`read_bvh` rejects non-finite values)."""
+    fields = (
+        ("rotations", motion.rotations),
+        ("root_translation", motion.root_translation),
+        ("joint_translations", motion.joint_translations),
+    )
+    for name, value in fields:
+        if value is None:
+            continue
+        finite = np.isfinite(np.asarray(value)).reshape(value.shape[0], -1).all(axis=1)
+        if not finite.all():
+            frame = int(np.argmin(finite))
+            raise ValueError(
+                f"write_bvh: `motion.{name}` of {motion.name or 'the motion'} is not finite at frame {frame} "
+                f"(0-based; {int((~finite).sum())} frames in all)"
+            )
+    for name in ("offsets", "end_site_offsets"):
+        value = np.asarray(getattr(motion.skeleton, name))
+        if not np.isfinite(value).all():
+            row = int(np.argmin(np.isfinite(value).all(axis=1)))
+            raise ValueError(f"write_bvh: `motion.skeleton.{name}` is not finite at row {row}")
 
 
 def _hierarchy_order(skeleton: Skeleton) -> list[int]:

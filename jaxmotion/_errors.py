@@ -3,6 +3,8 @@ import math
 import os
 import zlib
 
+import numpy as np
+
 
 class MotionFileError(ValueError):
     """A motion-capture file that cannot be read: names the file and, where known, the line.
@@ -62,3 +64,34 @@ def parse_number(path, line: int, token: str, what: str) -> float:
     if not math.isfinite(value):
         raise MotionFileError(path, line, f"{what}: {token!r} is not a finite number")
     return value
+
+
+def parse_count(path, line: int, token: str, what: str, *, positive: bool = False) -> int:
+    """`int(token)` for a token of ASCII digits only, or a `MotionFileError` naming `what`.
+
+    `str.isdigit` also accepts superscripts and other Unicode digits (`"²"`), which `int` then rejects.
+    """
+    if not (token.isascii() and token.isdigit()) or (positive and int(token) == 0):
+        kind = "a positive count" if positive else "a count"
+        raise MotionFileError(path, line, f"{what}: {token!r} is not {kind}")
+    return int(token)
+
+
+def check_reach(path, translations, end_site_offsets, frame_lines: list[int]) -> None:
+    """A `MotionFileError` at the first frame whose joint positions could overflow to infinity.
+
+    Forward kinematics only rotates and adds the local translations, so every joint's and end site's
+    distance from the origin is at most `Σ_j |t_j| + Σ_e |o_e|` (1-norms, `translations` `(T, J, 3)` with the
+    root's world position in column 0). Finite numbers in the file can still overflow (a length of 1e300 in
+    units of 1e-10); this bound being finite guarantees finite positions without computing them.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        reach = np.abs(translations).sum(axis=(1, 2)) + np.abs(end_site_offsets).sum()
+    bad = ~np.isfinite(reach)
+    if bad.any():
+        frame = int(np.argmax(bad))
+        raise MotionFileError(
+            path,
+            frame_lines[frame],
+            f"frame {frame + 1}: joint positions overflow (translations too large for float64 once scaled)",
+        )

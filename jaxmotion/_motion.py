@@ -1,3 +1,5 @@
+import math
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -121,8 +123,9 @@ class Motion(eqx.Module):
             raise ValueError(
                 f"Motion: `joint_translations` must have shape ({t}, {n}, 3), got {self.joint_translations.shape}"
             )
-        if not float(self.frame_rate) > 0:
-            raise ValueError(f"Motion: `frame_rate` must be positive, got {self.frame_rate}")
+        # Static, so always concrete: an infinite rate would make every time step 0 (NaN velocities).
+        if not (math.isfinite(float(self.frame_rate)) and float(self.frame_rate) > 0):
+            raise ValueError(f"Motion: `frame_rate` must be positive and finite, got {self.frame_rate}")
 
     @property
     def num_frames(self) -> int:

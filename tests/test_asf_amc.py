@@ -86,6 +86,12 @@ def _write_pair(tmp_path, asf_text, amc_text):
         ("asf", "length 7.03469", "length seven", "length seven"),
         ("asf", "lfemur ltibia", "lfemur ltibiaa", "lfemur ltibiaa"),
         ("asf", "dof rx rz", "dof rx qz", "dof rx qz"),
+        # Issue #16: a unit so small that metres overflow (to inf, or a body whose bones add up past it), a
+        # bone without its axis, a frame number in superscript digits (`str.isdigit` accepts them).
+        ("asf", "length 0.45", "length 1e-320", "length 1e-320"),
+        ("asf", "length 0.45", "length 1e-308", "length 1e-308"),
+        ("asf", "     axis 0 0 20  XYZ\n    dof rx ry rz", "    dof rx ry rz", "begin\n     id 2 "),
+        ("amc", "\n2\n", "\n\u00b2\n", "\n\u00b2\n"),
     ],
 )
 def test_bad_input_names_file_and_line(cmu_dir, tmp_path, target, old, new, marker):
@@ -101,6 +107,19 @@ def test_bad_input_names_file_and_line(cmu_dir, tmp_path, target, old, new, mark
     expected_line = text[: text.index(marker) + (1 if marker.startswith("\n") else 0)].count("\n") + 1
     assert info.value.path == str(asf if target == "asf" else amc)
     assert info.value.line == expected_line, str(info.value)
+
+
+def test_amc_values_that_overflow_once_scaled_name_their_frame(cmu_dir, tmp_path):
+    # Metres per unit 0.0254 / 1e-3 = 25.4: a finite root translation of 1e307 units is 2.5e308 m, inf.
+    lines = text_of(cmu_dir / "16_11.amc.gz").split("\n")[:63]
+    second = lines.index("2")
+    lines[second + 1] = lines[second + 1].replace("root ", "root 1e307 ", 1).rsplit(" ", 1)[0]
+    asf_text = text_of(cmu_dir / "16.asf.gz").replace("length 0.45", "length 1e-3", 1)
+    asf, amc = _write_pair(tmp_path, asf_text, "\n".join(lines))
+    with pytest.raises(jaxmotion.MotionFileError) as info:
+        jaxmotion.read_amc(amc, asf)
+    assert info.value.path == str(amc) and info.value.line == second + 1, str(info.value)
+    assert "frame 2" in str(info.value)
 
 
 def test_truncated_amc_names_the_incomplete_frame(cmu_dir, tmp_path):

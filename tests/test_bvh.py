@@ -258,6 +258,10 @@ def _line_of(text: str, needle: str) -> int:
         (lambda t: t.replace("OFFSET 0 -20 0", "OFFSET 0 -20"), "CHANNELS 1"),
         (lambda t: t.replace("Frame Time:\t0.04", "Frame Time:\tnan"), "Frame Time"),
         (lambda t: t[: t.index("\tJOINT leg")], None),
+        # Issue #16: a rate that overflows, and Unicode digits that `str.isdigit` accepts and `int` rejects.
+        (lambda t: t.replace("Frame Time:\t0.04", "Frame Time:\t1e-320"), "Frame Time"),
+        (lambda t: t.replace("Frames:\t2", "Frames:\t\u00b2"), "Frames"),
+        (lambda t: t.replace("CHANNELS 1 Zrotation", "CHANNELS \u00b9 Zrotation"), "CHANNELS \u00b9"),
     ],
 )
 def test_bad_input_names_file_and_line(tmp_path, mutate, line_marker):
@@ -332,3 +336,26 @@ def test_mutated_real_bvh_raises_only_motion_file_error(bandai_dir):
     (folder / "short.bvh").write_text(short + "\n")
     assert jaxmotion.read_bvh(folder / "short.bvh").num_frames == 20
     mutation_test(jaxmotion.read_bvh, folder / "short.bvh", ".bvh", examples=60)
+
+
+def test_motion_refuses_an_infinite_frame_rate_and_write_bvh_a_non_finite_motion(tmp_path):
+    path = tmp_path / "synthetic.bvh"
+    path.write_bytes(SYNTHETIC.encode())
+    motion = jaxmotion.read_bvh(path)
+    for rate in (np.inf, np.nan, 0.0):
+        with pytest.raises(ValueError, match="frame_rate"):
+            jaxmotion.Motion(motion.skeleton, motion.rotations, motion.root_translation, rate)
+    rotations = np.asarray(motion.rotations).copy()
+    rotations[1, 2, 0, 0] = np.nan
+    bad = jaxmotion.Motion(motion.skeleton, rotations, motion.root_translation, motion.frame_rate)
+    with pytest.raises(ValueError, match=r"rotations.*frame 1"):
+        jaxmotion.write_bvh(tmp_path / "nan.bvh", bad)
+    translation = np.asarray(motion.root_translation).copy()
+    translation[0, 1] = np.inf
+    bad = jaxmotion.Motion(motion.skeleton, motion.rotations, translation, motion.frame_rate)
+    with pytest.raises(ValueError, match=r"root_translation.*frame 0"):
+        jaxmotion.write_bvh(tmp_path / "inf.bvh", bad)
+    assert not (tmp_path / "nan.bvh").exists() and not (tmp_path / "inf.bvh").exists()
+    # The finite motion still writes and reads back.
+    again = jaxmotion.read_bvh(jaxmotion.write_bvh(tmp_path / "ok.bvh", motion))
+    np.testing.assert_allclose(again.root_translation, motion.root_translation, atol=1e-9)
