@@ -651,18 +651,27 @@ def point_cloud_candidates(
 
 def _momentum_rows(pa, la, theta, pb, lb, *, dt):
     """Both distances for a block of rows, component by component: each output entry is formed once, in one
-    fused pass, without materialising B's (rotated) vectors per pair."""
+    fused pass, without materialising B's (rotated) vectors per pair.
+
+    A pair with a non-finite input (either momentum, or its `theta`) is NaN, and only that pair: inputs are
+    zeroed there before the arithmetic (the double `where`), so gradients at the other pairs stay finite."""
     pa, la, pb, lb = (x.astype(dt) for x in (pa, la, pb, lb))
+    known = jnp.ones((pa.shape[0], pb.shape[0]), bool)
     if theta is not None:
         theta = theta.astype(dt)
+        known = jnp.isfinite(theta)
+        theta = jnp.where(known, theta, 0)
         c, s = jnp.cos(theta), jnp.sin(theta)
 
     def distance(x, y):
+        finite_x, finite_y = jnp.all(jnp.isfinite(x), axis=1), jnp.all(jnp.isfinite(y), axis=1)
+        x, y = jnp.where(finite_x[:, None], x, 0), jnp.where(finite_y[:, None], y, 0)
         (xx, xy, xz), (yx, yy, yz) = (x[:, d : d + 1] for d in range(3)), (y[None, :, d] for d in range(3))
         if theta is not None:
             yx, yz = c * yx + s * yz, c * yz - s * yx
         # The difference is formed before squaring: no cancellation between |x|² and |y|² near a match.
-        return safe_sqrt((xx - yx) ** 2 + (xy - yy) ** 2 + (xz - yz) ** 2)
+        d = safe_sqrt((xx - yx) ** 2 + (xy - yy) ** 2 + (xz - yz) ** 2)
+        return jnp.where(known & finite_x[:, None] & finite_y[None, :], d, jnp.nan)
 
     return distance(pa, pb), distance(la, lb)
 
@@ -696,7 +705,9 @@ def momentum_distance(
 
     **Returns:**
 
-    `(linear, angular)`, each `(frames_a, frames_b)` without alignment and `(n, m)` with it.
+    `(linear, angular)`, each `(frames_a, frames_b)` without alignment and `(n, m)` with it. An entry whose
+    momenta (or alignment) hold a NaN or infinity is NaN, never 0, and that entry alone: the other entries
+    and their gradients are unaffected. `transition_database` reads such entries as never a transition.
     """
     dt = _working_dtype(dtype)
     pa, pb, la, lb = (jnp.asarray(x) for x in (a.linear, b.linear, a.angular, b.angular))

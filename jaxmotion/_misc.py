@@ -12,9 +12,13 @@ _MIN_BUCKET = 64
 
 
 def safe_sqrt(x: Array) -> Array:
-    """`sqrt(max(x, 0))` whose gradient is zero, not infinite or NaN, at `x <= 0`."""
+    """`sqrt(max(x, 0))` whose gradient is zero, not infinite or NaN, at `x <= 0`; NaN stays NaN.
+
+    NaN fails `x > 0` as it fails every comparison: guarded by that test alone it would read as 0, a perfect
+    match for a distance (issue #16).
+    """
     positive = x > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1)), 0)
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1)), jnp.where(jnp.isnan(x), x, 0))
 
 
 def namespace(*xs):

@@ -351,6 +351,45 @@ def test_momentum_distance_raw_and_heading_invariant(clips):
     assert np.all(np.isfinite(g))
 
 
+def test_momentum_distance_is_nan_only_where_a_momentum_is_not_finite(clips):
+    """Issue #16: a guarded square root used to read NaN as 0, a perfect match."""
+    (a, pa, la), (b, pb, lb) = clips
+    pa, la, lb = pa.copy(), la.copy(), lb.copy()
+    pa[3, 1], la[7, 0], lb[11, 2] = np.nan, np.inf, np.nan
+    lin, ang = jaxmotion.momentum_distance(_momenta(pa, la), _momenta(pb, lb), dtype=jnp.float64)
+    ref_lin = np.linalg.norm(pa[:, None] - pb[None], axis=-1)  # numpy: NaN in, NaN out
+    with np.errstate(invalid="ignore"):
+        ref_ang = np.linalg.norm(la[:, None] - lb[None], axis=-1)
+    ref_ang[7] = np.nan  # inf - finite is inf in numpy; the kernel calls every non-finite input unknown
+    for got, ref in ((lin, ref_lin), (ang, ref_ang)):
+        got = np.asarray(got)
+        assert np.array_equal(np.isnan(got), np.isnan(ref)) and np.isnan(ref).any()
+        assert np.allclose(got[~np.isnan(ref)], ref[~np.isnan(ref)], rtol=1e-12)
+        assert np.all(got[~np.isnan(ref)] > 0)
+    # With alignments: NaN exactly at the pairs that compare a non-finite frame, or whose theta is NaN.
+    _, alignment = jaxmotion.point_cloud_distance(a, b, window=K, return_alignment=True, dtype=jnp.float64)
+    theta = np.asarray(alignment.theta).copy()
+    theta[20, 30] = np.nan
+    lin, ang = jaxmotion.momentum_distance(
+        _momenta(pa, la), _momenta(pb, lb), alignment=theta, offset=0, dtype=jnp.float64
+    )
+    expected = np.zeros(theta.shape, bool)
+    expected[3] = True
+    expected[20, 30] = True
+    assert np.array_equal(np.isnan(np.asarray(lin)), expected)
+    expected[3] = False
+    expected[7], expected[:, 11] = True, True
+    assert np.array_equal(np.isnan(np.asarray(ang)), expected)
+
+    # Gradients of the finite entries, taken through the kernel, are finite (the double `where`).
+    def loss(p, q):
+        d, _ = jaxmotion.momentum_distance(_momenta(p, p), _momenta(q, q), dtype=jnp.float64)
+        return jnp.sum(jnp.where(jnp.isnan(d), 0, d))
+
+    grads = jax.grad(loss, argnums=(0, 1))(jnp.asarray(pa), jnp.asarray(pb))
+    assert np.all(np.isfinite(np.delete(np.asarray(grads[0]), 3, axis=0))) and np.all(np.isfinite(grads[1]))
+
+
 def test_bad_input_names_the_parameter(clips):
     (a, pa, la), _ = clips
     with pytest.raises(ValueError, match="window"):
