@@ -42,12 +42,13 @@ from typing import Literal, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jax.sharding import Mesh
 from jaxtyping import Array, Float, Int
 
 from ._alignment import Alignment, safe_atan2
-from ._misc import safe_sqrt
+from ._misc import is_traced, safe_sqrt
 from ._momentum import Momentum
 from ._sharding import device_count, map_row_blocks, row_blocks, unblock_rows
 
@@ -117,6 +118,41 @@ def _as_positions(name: str, x) -> Array:
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.result_type(float))
     return x
+
+
+def check_weights(name: str, weights) -> None:
+    """`ValueError` naming `name` unless concrete `weights` are finite, non-negative and not all zero
+    (a zero total divides every distance by zero: an all-NaN matrix). `None` and traced weights pass:
+    `_setup` checks those with `eqx.error_if`."""
+    if weights is None or is_traced(weights):
+        return
+    w = np.asarray(weights)
+    if not np.all(np.isfinite(w)):
+        raise ValueError(f"{name} must be finite, got {w}")
+    if np.any(w < 0):
+        raise ValueError(f"{name} must be non-negative, got {w}")
+    if not np.sum(w) > 0:
+        raise ValueError(f"{name} must not all be zero (they sum to {np.sum(w)}), got {w}")
+
+
+def _traced_weights(name: str, w: Array) -> Array:
+    """`w` with `check_weights`'s tests as `eqx.error_if`s, for weights known only at run time."""
+    w = eqx.error_if(w, ~jnp.all(jnp.isfinite(w)), f"{name} must be finite")
+    w = eqx.error_if(w, jnp.any(w < 0), f"{name} must be non-negative")
+    return eqx.error_if(w, ~(jnp.sum(w) > 0), f"{name} must not all be zero")
+
+
+def _checks_weights(fn):
+    """Run `check_weights` on the `joint_weights` and `frame_weights` of a jitted entry point before it
+    traces them, so that concrete weights give a `ValueError` rather than a run-time error."""
+
+    @functools.wraps(fn)
+    def checked(*args, **kwargs):
+        for name in ("joint_weights", "frame_weights"):
+            check_weights(name, kwargs.get(name))
+        return fn(*args, **kwargs)
+
+    return checked
 
 
 def _tile_sizes(tile, rows: int, cols: int) -> tuple[int, int]:
@@ -485,6 +521,10 @@ def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense:
     u = None if frame_weights is None else jnp.asarray(frame_weights)
     if u is not None and u.shape != (k,):
         raise ValueError(f"frame_weights must have shape (window,) = ({k},), got {u.shape}")
+    if joint_weights is not None:
+        v = _traced_weights("joint_weights", v)
+    if u is not None:
+        u = _traced_weights("frame_weights", u)
     w = _Weights(v, u)
     y0 = lax.stop_gradient(
         (jnp.sum(a[..., 1] @ v) + jnp.sum(b[..., 1] @ v)) / ((a.shape[0] + b.shape[0]) * jnp.sum(v))
@@ -527,6 +567,7 @@ def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense:
     )
 
 
+@_checks_weights
 @eqx.filter_jit
 def point_cloud_distance(
     # Joint and coordinate axes unbound (`_`): the body checks them with errors that name the parameter.
@@ -557,7 +598,8 @@ def point_cloud_distance(
     - `window`: `k`, the frames per window.
     - `joint_weights`: `v`, a weight per joint (default `1/joints`).
     - `frame_weights`: `u`, a weight per window frame (default `1/k`). With both defaults the weights sum to
-        one and `D` is the mean squared distance in m².
+        one and `D` is the mean squared distance in m². Weights must be finite and non-negative, not all
+        zero: `ValueError` naming the parameter for concrete weights, `eqx.error_if` for traced ones.
     - `return_alignment`: also return every pair's minimising floor motion of B's window onto A's.
     - `tile`: output rows and columns computed at a time (int, or a pair); memory is O(tile²) beyond the
         output itself. Tiles are made equal and no larger than this; around 500 to 600 rows keep a tile's
@@ -588,6 +630,7 @@ def point_cloud_distance(
     return (d, alignment) if return_alignment else d
 
 
+@_checks_weights
 @eqx.filter_jit
 def point_cloud_candidates(
     a: Float[Array, "frames_a joints 3"],

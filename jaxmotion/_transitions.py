@@ -23,7 +23,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._alignment import Alignment
-from ._distances import momentum_distance, point_cloud_distance
+from ._distances import check_weights, momentum_distance, point_cloud_distance
 from ._momentum import Momentum
 
 METRICS = ("point_cloud", "momentum", "hybrid")
@@ -305,6 +305,7 @@ def transition_database(
     """
     if not (len(positions) == len(linear_momentum) == len(angular_momentum)) or not positions:
         raise ValueError("transition_database: give positions and both momenta for the same, nonempty, clips")
+    check_weights("joint_weights", joint_weights)  # here: inside `_database_matrices` they are traced
     frames = tuple(int(jnp.shape(x)[0]) for x in positions)
     for c, (p, ell) in enumerate(zip(linear_momentum, angular_momentum, strict=True)):
         if jnp.shape(p) != (frames[c], 3) or jnp.shape(ell) != (frames[c], 3):

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -408,6 +409,38 @@ def test_bad_input_names_the_parameter(clips):
         jaxmotion.point_cloud_distance(a, window=K, dtype=jnp.float16)
     with pytest.raises(ValueError, match="per_row"):
         jaxmotion.point_cloud_candidates(a, window=K, per_row=0)
+    # Issue #16: weights that are zero in total, NaN or negative gave an all-NaN matrix, or were accepted.
+    joints = a.shape[1]
+    bad_weights = {
+        "must not all be zero": np.zeros(joints),
+        "must be finite": np.r_[np.nan, np.ones(joints - 1)],
+        "must be non-negative": np.r_[-1.0, np.ones(joints - 1)],
+    }
+    for message, w in bad_weights.items():
+        for kernel in (jaxmotion.point_cloud_distance, jaxmotion.point_cloud_candidates):
+            with pytest.raises(ValueError, match=f"joint_weights {message}"):
+                kernel(a, window=K, joint_weights=w)
+            with pytest.raises(ValueError, match=f"frame_weights {message}"):
+                kernel(a, window=K, frame_weights=w[:K] if message != "must not all be zero" else np.zeros(K))
+        # Traced (the weights of a fit), the same check is a run-time error naming the parameter.
+        with pytest.raises(eqx.EquinoxRuntimeError, match=f"joint_weights {message}"):
+            eqx.filter_jit(lambda v: jaxmotion.point_cloud_distance(a, window=K, joint_weights=v))(w)
+        with pytest.raises(eqx.EquinoxRuntimeError, match=f"frame_weights {message}"):
+            eqx.filter_jit(lambda u: jaxmotion.point_cloud_distance(a, window=K, frame_weights=u))(
+                w[:K] if message != "must not all be zero" else np.zeros(K)
+            )
+    with pytest.raises(ValueError, match="joint_weights must be non-negative"):
+        jaxmotion.transition_database(
+            [a], [pa], [la], window=K, joint_weights=np.r_[-1.0, np.ones(joints - 1)]
+        )
+    # A single zero weight (a joint left out) is allowed: D then equals the matrix without that joint.
+    one_out = np.r_[0.0, np.ones(joints - 1)]
+    np.testing.assert_allclose(
+        jaxmotion.point_cloud_distance(a, window=K, joint_weights=one_out, dtype=jnp.float64),
+        jaxmotion.point_cloud_distance(a[:, 1:], window=K, joint_weights=one_out[1:], dtype=jnp.float64),
+        rtol=1e-9,
+        atol=1e-12,
+    )
     with pytest.raises(ValueError, match="offset"):
         jaxmotion.momentum_distance(
             _momenta(pa, la), _momenta(pa, la), alignment=jnp.zeros((50, 50)), offset=10
