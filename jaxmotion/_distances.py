@@ -195,14 +195,34 @@ def _diagonal_sums(m: Array, k: int, u: Array | None) -> Array:
         span *= 2
 
 
-def _prepare(positions: Array, count: int, halo: int, k: int, w: _Weights, y0: Array, dt) -> _Clip:
-    """Pad a clip so that its windows `-halo .. count + halo - 1` exist, and compute its tile operands."""
+def _finite_frames(positions: Array) -> tuple[Array, Array]:
+    """Which frames hold only finite coordinates, and the clip with the others replaced by the finite
+    frames' mean pose (a stand-in, so that no NaN or infinity enters the sums shared by every pair: the
+    height offset, the tiles' origins). Windows holding a stand-in frame are then invalid (`_prepare`).
+
+    The replacement is a `where`, so no gradient flows to (or from) the replaced coordinates."""
+    finite = jnp.all(jnp.isfinite(positions), axis=(1, 2))
+    kept = jnp.where(finite[:, None, None], positions, 0)
+    stand_in = jnp.sum(kept, axis=0) / jnp.maximum(jnp.sum(finite), 1)
+    return finite, jnp.where(finite[:, None, None], positions, stand_in[None])
+
+
+def _prepare(
+    positions: Array, count: int, halo: int, k: int, w: _Weights, y0: Array, dt, finite: Array | None = None
+) -> _Clip:
+    """Pad a clip so that its windows `-halo .. count + halo - 1` exist, and compute its tile operands.
+
+    `finite` (per frame, from `_finite_frames`) marks the windows holding a non-finite frame invalid, as the
+    padding is: their pairs are `+inf`."""
     frames = positions.shape[0]
     n = frames - k + 1
     padded = jnp.pad(positions, ((halo, count + halo - n), (0, 0), (0, 0)), mode="edge")
     windows = count + 2 * halo
     index = jnp.arange(windows) - halo
     valid = (index >= 0) & (index < n)
+    if finite is not None:
+        whole = _window_sum(finite.astype(jnp.int32), k, None) == k  # (n,): every frame of the window finite
+        valid &= jnp.pad(whole, (halo, count + halo - n), constant_values=False)
     v = w.joints.astype(padded.dtype)
     u = jnp.full((k,), 1 / k, padded.dtype) if w.frames is None else w.frames.astype(padded.dtype)
     v_total, u_total = jnp.sum(v), jnp.sum(u)
@@ -292,15 +312,20 @@ def _tile(
     cos_term, sin_term, height, frame_a, frame_b = (
         _materialised(gate, cross, a, b) if want_alignment else cross(a, b)
     )
-    d = _combine(a.spread, b.spread, cos_term, sin_term, height)
+    # Pairs with a window that holds a non-finite frame (or padding): +inf, and no motion (NaN).
+    valid = a.valid[:, None] & b.valid[None, :]
+    d = jnp.where(valid, _combine(a.spread, b.spread, cos_term, sin_term, height), jnp.inf)
     if not want_alignment:
         return d, None
     (local_a, origin_a), (local_b, origin_b) = frame_a, frame_b
     at_a = ((local_a[:, 0:1], local_a[:, 1:2]), origin_a.astype(dt))
     at_b = ((local_b[None, :, 0], local_b[None, :, 1]), origin_b.astype(dt))
     theta, c, s = _rotation(cos_term, sin_term)
-    alignment = Alignment(theta, *_shift(c, s, at_a, at_b))
-    return (d, alignment, _shift(c, -s, at_b, at_a)) if want_inverse else (d, alignment)
+    unknown = lambda x: jnp.where(valid, x, jnp.nan)
+    alignment = Alignment(unknown(theta), *map(unknown, _shift(c, s, at_a, at_b)))
+    if not want_inverse:
+        return d, alignment
+    return d, alignment, tuple(map(unknown, _shift(c, -s, at_b, at_a)))
 
 
 def _rotation(cos_term, sin_term):
@@ -514,7 +539,9 @@ def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense:
             raise ValueError(f"{name} has {x.shape[0]} frames, fewer than window={k}")
     na, nb = a.shape[0] - k + 1, b.shape[0] - k + 1
     precision = jnp.result_type(a.dtype, b.dtype)
-    a, b = a.astype(precision), b.astype(precision)
+    # Non-finite frames are replaced (and their windows marked invalid) before anything sums over frames.
+    finite_a, a = _finite_frames(a.astype(precision))
+    finite_b, b = _finite_frames(b.astype(precision)) if b_given else (finite_a, a)
     v = jnp.full((joints,), 1 / joints, precision) if joint_weights is None else jnp.asarray(joint_weights)
     if v.shape != (joints,):
         raise ValueError(f"joint_weights must have shape ({joints},), got {v.shape}")
@@ -538,11 +565,15 @@ def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense:
         # Candidate tiles must not overlap (a column would be found twice), so both clips are padded; the
         # one-window halo feeds the local-minimum test.
         halo, per_device, col_count = 1, rows * -(-na // (rows * devices)), cols * -(-nb // cols)
-    clip_a = _prepare(a, devices * per_device, halo, k, w, y0, dt)
+    clip_a = _prepare(a, devices * per_device, halo, k, w, y0, dt, finite_a)
     if b_given:
-        clip_b = _prepare(b, col_count, halo, k, w, y0, dt)
+        clip_b = _prepare(b, col_count, halo, k, w, y0, dt, finite_b)
     else:
-        clip_b = clip_a if col_count == devices * per_device else _prepare(a, col_count, halo, k, w, y0, dt)
+        clip_b = (
+            clip_a
+            if col_count == devices * per_device
+            else _prepare(a, col_count, halo, k, w, y0, dt, finite_a)
+        )
     length = per_device + 2 * halo
     blocked = clip_a._replace(
         **{name: row_blocks(getattr(clip_a, name), devices, per_device, length) for name in _WINDOW_FIELDS},
@@ -614,6 +645,11 @@ def point_cloud_distance(
 
     `D`, of shape `(frames_a - k + 1, frames_b - k + 1)`; with `return_alignment`, `(D, Alignment)` whose
     fields have that shape too.
+
+    A frame holding a NaN or infinite coordinate is confined to the pairs whose windows hold it: there `D`
+    is `+inf` (never a local minimum, never below a threshold, so never a transition) and the alignment NaN
+    (there is no motion); every other entry, and its gradient, is what it would be without that frame.
+    No error is raised, since a value-dependent error would stop a whole database for one bad frame.
     """
     s = _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense=True)
     kernel = functools.partial(
@@ -664,7 +700,9 @@ def point_cloud_candidates(
 
     **Returns:**
 
-    A `Candidates` with `(frames_a - k + 1, per_row)` fields, sorted by distance in each row.
+    A `Candidates` with `(frames_a - k + 1, per_row)` fields, sorted by distance in each row. Pairs whose
+    windows hold a non-finite coordinate are `+inf` in `D` (see `point_cloud_distance`), so never candidates;
+    the other rows' candidates are unaffected.
     """
     if not isinstance(per_row, int) or per_row < 1:
         raise ValueError(f"per_row must be a positive int, got {per_row!r}")

@@ -302,6 +302,9 @@ def transition_database(
     **Returns:**
 
     A `TransitionDatabase`. Momenta are compared at the middle frame of each window (`window // 2`).
+    A pair whose windows hold a non-finite position, or whose momenta are not finite, is `+inf` in all three
+    distances (never a transition; its alignment is NaN when the positions are at fault); the other pairs
+    are unaffected.
     """
     if not (len(positions) == len(linear_momentum) == len(angular_momentum)) or not positions:
         raise ValueError("transition_database: give positions and both momenta for the same, nonempty, clips")
@@ -351,12 +354,17 @@ def _database_matrices(positions, p, ell, kept, middles, *, window, heading_inva
         lin, ang = momentum_distance(clips, clips, dtype=dtype)
         rows = middles
     lin, ang = lin[rows[:, None], rows[None, :]], ang[rows[:, None], rows[None, :]]
+    alignment = alignment[grid]
+    # A pair without a motion (a window holding a non-finite frame) or with an unknown (NaN) distance is
+    # never a transition: +inf in all three matrices, whichever metric the thresholds select.
+    unknown = ~jnp.isfinite(alignment.theta)
+    never = lambda x: jnp.where(unknown | jnp.isnan(x), jnp.inf, x)
     return dict(
         # `point_cloud_distance` with unit total weight is a mean squared distance: its root is in metres.
-        point_cloud=jnp.sqrt(jnp.maximum(d[grid], 0.0)),
-        linear=lin,
-        angular=ang,
-        alignment=alignment[grid],
+        point_cloud=never(jnp.sqrt(jnp.maximum(d[grid], 0.0))),
+        linear=never(lin),
+        angular=never(ang),
+        alignment=alignment,
     )
 
 

@@ -549,3 +549,70 @@ def test_rows_split_over_two_processes_with_jax_distributed(clips, tmp_path):
     windows = a.shape[0] - K + 1
     assert covered[0][0] == 0 and covered[-1][1] >= windows
     assert all(x[1] == y[0] for x, y in zip(covered, covered[1:], strict=False)), covered
+
+
+@pytest.mark.parametrize(("same", "tile"), [(False, (7, 5)), (True, 7)])
+def test_a_non_finite_frame_is_confined_to_the_pairs_whose_windows_hold_it(clips, same, tile):
+    """Issue #16: one NaN coordinate used to make every entry NaN (the height offset and the tiles' origins
+    sum over all frames), so no candidate survived anywhere. Tiles of 7 (square: the symmetric path) and
+    (7, 5) put the frame's windows across tile borders."""
+    (a, _, _), (b, _, _) = clips
+    a, b = a[:36], b[:40]
+    b = a if same else b
+    bad_a, bad_b = a.copy(), b.copy()
+    bad_a[20, 4, 1] = np.nan
+    if not same:
+        bad_b[33, 0, 0] = np.inf
+    else:
+        bad_b = bad_a
+    ref, theta, x0, z0 = brute_force(a, b, K)  # the clean clips, pair by pair
+    held = lambda frame, n: (np.arange(n) <= frame) & (np.arange(n) > frame - K)
+    rows = held(20, ref.shape[0])
+    cols = held(20, ref.shape[1]) if same else held(33, ref.shape[1])
+    unknown = rows[:, None] | cols[None, :]
+    expected = np.where(unknown, np.inf, ref)
+    d, alignment = jaxmotion.point_cloud_distance(
+        bad_a, None if same else bad_b, window=K, return_alignment=True, dtype=jnp.float64, tile=tile
+    )
+    d = np.asarray(d)
+    assert np.array_equal(np.isposinf(d), unknown) and not np.isnan(d).any()
+    assert np.max(np.abs(d[~unknown] - ref[~unknown])) < 1e-10 * np.median(ref)
+    for got, want in ((alignment.theta, theta), (alignment.x0, x0), (alignment.z0, z0)):
+        got = np.asarray(got)
+        assert np.array_equal(np.isnan(got), unknown)
+        assert np.max(np.abs(wrap(got - want))[~unknown]) < 1e-9
+    d32 = jaxmotion.point_cloud_distance(bad_a, None if same else bad_b, window=K, tile=tile)
+    assert np.array_equal(np.isposinf(np.asarray(d32)), unknown)
+
+    # Gradients: those of the finite entries equal the clean clips' (the same entries, summed).
+    weights = jnp.asarray(np.random.default_rng(3).uniform(0.5, 1.5, a.shape[1]))
+
+    def loss(v, p, q):
+        out = jaxmotion.point_cloud_distance(p, q, window=K, joint_weights=v, dtype=jnp.float64, tile=tile)
+        return jnp.sum(jnp.where(unknown, 0, out))
+
+    bad_b_arg, b_arg = (None, None) if same else (bad_b, b)
+    g_bad = jax.grad(loss, argnums=(0, 1))(weights, bad_a, bad_b_arg)
+    g_clean = jax.grad(loss, argnums=(0, 1))(weights, a, b_arg)
+    assert np.all(np.isfinite(g_bad[0])) and np.all(np.isfinite(g_bad[1]))
+    np.testing.assert_allclose(g_bad[0], g_clean[0], rtol=1e-9)
+
+    # Candidates: the local minima of the confined matrix; rows holding the frame have none.
+    threshold = float(np.quantile(ref, 0.6))
+    exclude = 1 if same else 0
+    found = jaxmotion.point_cloud_candidates(
+        bad_a,
+        None if same else bad_b,
+        window=K,
+        per_row=3,
+        threshold=threshold,
+        exclude=exclude,
+        tile=9 if same else (9, 8),
+        dtype=jnp.float64,
+    )
+    want = brute_candidates(expected, 3, threshold, "2d", exclude)
+    assert sum(len(r) for r in want) > 3 and all(not want[i] for i in np.flatnonzero(rows))
+    for i, row in enumerate(want):
+        assert list(found.index[i, : len(row)]) == [j for _, j in row]
+        assert np.all(found.index[i, len(row) :] == -1)
+        assert np.allclose(found.distance[i, : len(row)], [x for x, _ in row], rtol=1e-9)
