@@ -189,3 +189,48 @@ def test_transition_database_against_per_pair_loop(cmu_dir, heading_invariant):
                 rotated = np.stack([c * ux + s * uz, np.broadcast_to(uy, t.shape), c * uz - s * ux], -1)
                 expected = np.linalg.norm(ua[:, None, :] - rotated, axis=-1)
                 np.testing.assert_allclose(got[block], expected, rtol=1e-10, atol=1e-12)
+
+
+def test_transition_database_confines_non_finite_frames_and_momenta(cmu_dir):
+    """Issue #16: one NaN coordinate made every pair NaN (no transition anywhere, no warning), and a NaN
+    momentum compared as a perfect 0."""
+    k = 5
+    clips = []
+    for name, first in (("16_11", 0), ("16_21", 40)):
+        motion = jaxmotion.trim(jaxmotion.load(cmu_dir / f"{name}.amc.gz"), first, first + 100)
+        positions, _ = jaxmotion.forward_kinematics(motion)
+        body = jaxmotion.momentum(motion, jaxmotion.body_model(motion.skeleton))
+        clips.append([np.asarray(x)[::4].copy() for x in (positions, body.linear, body.angular)])
+    clean = jaxmotion.transition_database(*zip(*clips, strict=True), window=k, dtype=jnp.float64)
+    clips[0][0][10, 3, 2] = np.nan  # a position of clip 0's frame 10: its windows 6 .. 10
+    clips[1][1][12, 0] = np.nan  # clip 1's linear momentum at frame 12, the middle frame of its window 10
+    db = jaxmotion.transition_database(*zip(*clips, strict=True), window=k, dtype=jnp.float64)
+    w = db.clip.shape[0]
+    first_of_clip_1 = int(np.sum(np.asarray(db.clip) == 0))
+    held = np.zeros(w, bool)
+    held[6:11] = True
+    no_motion = held[:, None] | held[None, :]
+    momentum_row = np.zeros(w, bool)
+    momentum_row[first_of_clip_1 + 10] = True
+    no_linear = no_motion | momentum_row[:, None] | momentum_row[None, :]
+    for name, unknown in (("point_cloud", no_motion), ("linear", no_linear), ("angular", no_motion)):
+        got, ref = np.asarray(getattr(db, name)), np.asarray(getattr(clean, name))
+        assert np.array_equal(np.isposinf(got), unknown) and not np.isnan(got).any(), name
+        power = 2 if name == "point_cloud" else 1  # squared: the root turns 1e-17 m² of rounding into 1e-8 m
+        np.testing.assert_allclose(got[~unknown] ** power, ref[~unknown] ** power, rtol=1e-9, atol=1e-14)
+    assert np.array_equal(np.isnan(np.asarray(db.alignment.theta)), no_motion)
+
+    # Transitions: found as before wherever no unknown entry is within reach of the local-minimum test.
+    near = np.zeros((w, w), bool)
+    for di, dj in [(0, 0), *NEIGHBOURS]:
+        near |= np.roll(np.roll(no_linear, di, 0), dj, 1)
+    for thresholds in (
+        jaxmotion.Thresholds(point_cloud=float(np.quantile(clean.point_cloud, 0.3))),
+        jaxmotion.Thresholds(
+            linear=float(np.quantile(clean.linear, 0.3)), angular=float(np.quantile(clean.angular, 0.3))
+        ),
+    ):
+        before = np.asarray(jaxmotion.transition_mask(clean, thresholds))
+        after = np.asarray(jaxmotion.transition_mask(db, thresholds))
+        assert after.sum() > 5 and not (after & no_linear).any()
+        assert np.array_equal(after[~near], before[~near])
