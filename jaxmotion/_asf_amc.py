@@ -36,10 +36,14 @@ class _Asf:
     scale: float
 
 
-def _axis_matrix(path, line: int, angles: list[float], order: str, degrees: bool) -> np.ndarray:
-    """ASF `axis`/`orientation` rotation: the axes in `order` are applied first to last, C = R_last ... R_first."""
+def _check_axis_order(path, line: int, order: str) -> None:
     if sorted(order.upper()) != ["X", "Y", "Z"]:
         raise MotionFileError(path, line, f"axis order {order!r} must name X, Y and Z once each")
+
+
+def _axis_matrix(path, line: int, angles: list[float], order: str, degrees: bool) -> np.ndarray:
+    """ASF `axis`/`orientation` rotation: the axes in `order` are applied first to last, C = R_last ... R_first."""
+    _check_axis_order(path, line, order)
     a = np.deg2rad(angles) if degrees else np.asarray(angles)
     return euler_to_matrix(np.asarray(a, dtype=float)[::-1], order.upper()[::-1])
 
@@ -134,7 +138,7 @@ def _parse_asf(path: str | os.PathLike, scale: float | None) -> _Asf:
                     raise MotionFileError(path, n, "axis needs 3 angles and an order such as XYZ")
                 bone.axis = [parse_number(path, n, v, "axis") for v in values[:3]]
                 bone.axis_order = values[3]
-                _axis_matrix(path, n, bone.axis, bone.axis_order, True)
+                _check_axis_order(path, n, bone.axis_order)
             elif key == "dof":
                 dofs = tuple(v.lower() for v in values)
                 if len(set(dofs)) != len(dofs) or not set(dofs) <= set(_ROTATION_DOFS):

@@ -135,5 +135,7 @@ def test_mutated_real_amc_and_asf_raise_only_motion_file_error(cmu_dir, tmp_path
     short = tmp_path / "short.amc"
     short.write_text("\n".join(text_of(cmu_dir / "16_11.amc.gz").split("\n")[: 3 + 30 * 8]) + "\n")
     assert jaxmotion.read_amc(short, asf).num_frames == 8
-    mutation_test(lambda path: jaxmotion.read_amc(path, asf), short, ".amc", examples=40)
-    mutation_test(lambda path: jaxmotion.read_amc(short, path), asf, ".asf", examples=40, also_named=[short])
+    mutation_test(lambda path: jaxmotion.load(path, skeleton=asf), short, ".amc", examples=100)
+    mutation_test(
+        lambda path: jaxmotion.load(short, skeleton=path), asf, ".asf", examples=100, also_named=[short]
+    )

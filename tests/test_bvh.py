@@ -1,5 +1,8 @@
+import collections
 import gzip
+import math
 import pathlib
+import re
 import tempfile
 
 import hypothesis
@@ -277,10 +280,43 @@ def test_bad_input_names_file_and_line(tmp_path, mutate, line_marker):
     assert isinstance(error, ValueError)
 
 
+# Tokens that have broken the readers (issue #16): numbers that overflow once inverted or scaled, digits that
+# `str.isdigit` accepts and `int` rejects (superscripts) or `float` accepts (Arabic-Indic), non-finite values.
+TRICKY = [
+    "1e-320",
+    "1e-308",
+    "1e300",
+    "1e308",
+    "-1e308",
+    "\u00b2",
+    "\u00b9\u2070",
+    "\u0663",
+    "nan",
+    "-inf",
+    "0",
+    "-1",
+    "9" * 400,
+    "",
+]
+
+
 def _mutations(text: str):
     lines = text.split("\n")
     index = st.integers(0, len(lines) - 1)
-    garbage = st.text(st.sampled_from("0123456789 .-+eE{}:\tabcXYZnan\r"), max_size=12)
+    garbage = st.text(st.sampled_from("0123456789 .-+eE{}:\tabcXYZnan\r\u00b2\u0663"), max_size=12)
+    # Token substitutions, from every token and (more often hit, fewer of them) from keyword lines.
+    spans = [(n, m.start(), m.end()) for n, line in enumerate(lines) for m in re.finditer(r"\S+", line)]
+    keyword_spans = [span for span in spans if re.search("[A-Za-z]", lines[span[0]])]
+    # Header values: lines with a colon, and a one-token line after one (BVH `Frames:` and `Frame Time:`, an
+    # AMC's first frame number, an ASF's section openings).
+    colon = [n for n, line in enumerate(lines) if ":" in line]
+    header = set(colon) | {n + 1 for n in colon if n + 1 < len(lines) and len(lines[n + 1].split()) == 1}
+    header_spans = [span for span in spans if span[0] in header] or spans
+
+    def substitute(a):
+        (n, start, end), token = a
+        return "\n".join(lines[:n] + [lines[n][:start] + token + lines[n][end:]] + lines[n + 1 :])
+
     return st.one_of(
         st.integers(0, len(text)).map(lambda n: text[:n]),
         index.map(lambda i: "\n".join(lines[:i] + lines[i + 1 :])),
@@ -294,6 +330,9 @@ def _mutations(text: str):
         st.tuples(st.integers(0, len(text)), st.binary(min_size=1, max_size=4)).map(
             lambda a: text[: a[0]] + a[1].decode("latin-1") + text[a[0] :]
         ),
+        st.tuples(st.sampled_from(spans), st.sampled_from(TRICKY)).map(substitute),
+        st.tuples(st.sampled_from(keyword_spans), st.sampled_from(TRICKY)).map(substitute),
+        st.tuples(st.sampled_from(header_spans), st.sampled_from(TRICKY)).map(substitute),
     )
 
 
@@ -305,11 +344,29 @@ def text_of(path: pathlib.Path) -> str:
         return f.read()
 
 
+def _line_count(path: pathlib.Path) -> int:
+    """Lines as the readers count them (LF, CRLF or CR), from the bytes (the readers' decoding)."""
+    text = path.read_bytes().decode("utf-8", errors="replace")
+    return len(text.replace("\r\n", "\n").replace("\r", "\n").split("\n"))
+
+
+def all_points_finite(motion) -> bool:
+    """Whether every joint and end site is finite in every frame (numpy forward kinematics: no compilation
+    per mutant's shapes)."""
+    pos, ori = numpy_fk(motion.skeleton.parents, motion.rotations, numpy_local_translations(motion))
+    offsets = np.asarray(motion.skeleton.end_site_offsets)
+    ends = [pos[:, p] + ori[:, p] @ offsets[e] for e, p in enumerate(motion.skeleton.end_site_parents)]
+    return bool(np.all(np.isfinite(pos)) and all(np.all(np.isfinite(e)) for e in ends))
+
+
 def mutation_test(read, original: pathlib.Path, suffix: str, examples: int, also_named=()):
-    """Mutate a real file; the reader must either succeed or raise MotionFileError (naming the mutated file,
-    or one of `also_named`: an AMC that no longer fits its mutated skeleton), nothing else."""
+    """Mutate a real file; `read` (a `load`) must either return a motion whose joints and end sites are all
+    finite, or raise `MotionFileError` naming the mutated file (or one of `also_named`: an AMC that no longer
+    fits its mutated skeleton) and a line of it, nothing else. A line of `None` (the whole file) is allowed
+    only for a file that cannot be read at all."""
     text = text_of(original)
     folder = pathlib.Path(tempfile.mkdtemp())
+    seen = collections.Counter()
 
     @hypothesis.settings(max_examples=examples, deadline=None, derandomize=True, database=None)
     @hypothesis.given(_mutations(text))
@@ -317,11 +374,24 @@ def mutation_test(read, original: pathlib.Path, suffix: str, examples: int, also
         path = folder / f"mutated{suffix}"
         path.write_bytes(mutated.encode("utf-8", errors="surrogateescape"))
         try:
-            read(path)
+            motion = read(path)
         except jaxmotion.MotionFileError as error:
-            assert error.path in (str(path), *map(str, also_named))
+            named = {str(p): p for p in (path, *map(pathlib.Path, also_named))}
+            assert error.path in named, str(error)
+            if error.line is None:
+                assert error.reason.startswith("cannot read the file"), str(error)
+            else:
+                assert isinstance(error.line, int), str(error)
+                assert 1 <= error.line <= _line_count(named[error.path]), str(error)
+            seen["error"] += 1
+        else:
+            assert all_points_finite(motion), f"non-finite positions from {mutated[:200]!r}"
+            assert math.isfinite(motion.frame_rate) and motion.frame_rate > 0, motion.frame_rate
+            seen["read"] += 1
 
     check()
+    # Both outcomes occur: the mutants are neither all fatal nor all harmless.
+    assert seen["error"] > examples // 10 and seen["read"] > 0, seen
 
 
 def test_mutated_real_bvh_raises_only_motion_file_error(bandai_dir):
@@ -335,7 +405,7 @@ def test_mutated_real_bvh_raises_only_motion_file_error(bandai_dir):
     folder = pathlib.Path(tempfile.mkdtemp())
     (folder / "short.bvh").write_text(short + "\n")
     assert jaxmotion.read_bvh(folder / "short.bvh").num_frames == 20
-    mutation_test(jaxmotion.read_bvh, folder / "short.bvh", ".bvh", examples=60)
+    mutation_test(jaxmotion.load, folder / "short.bvh", ".bvh", examples=200)
 
 
 def test_motion_refuses_an_infinite_frame_rate_and_write_bvh_a_non_finite_motion(tmp_path):
