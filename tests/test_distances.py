@@ -416,19 +416,19 @@ def test_bad_input_names_the_parameter(clips):
         "must be finite": np.r_[np.nan, np.ones(joints - 1)],
         "must be non-negative": np.r_[-1.0, np.ones(joints - 1)],
     }
+    # Traced (the weights of a fit), the same checks are run-time errors naming the parameter.
+    traced_joints = eqx.filter_jit(lambda v: jaxmotion.point_cloud_distance(a, window=K, joint_weights=v))
+    traced_frames = eqx.filter_jit(lambda u: jaxmotion.point_cloud_distance(a, window=K, frame_weights=u))
     for message, w in bad_weights.items():
         for kernel in (jaxmotion.point_cloud_distance, jaxmotion.point_cloud_candidates):
             with pytest.raises(ValueError, match=f"joint_weights {message}"):
                 kernel(a, window=K, joint_weights=w)
             with pytest.raises(ValueError, match=f"frame_weights {message}"):
                 kernel(a, window=K, frame_weights=w[:K] if message != "must not all be zero" else np.zeros(K))
-        # Traced (the weights of a fit), the same check is a run-time error naming the parameter.
         with pytest.raises(eqx.EquinoxRuntimeError, match=f"joint_weights {message}"):
-            eqx.filter_jit(lambda v: jaxmotion.point_cloud_distance(a, window=K, joint_weights=v))(w)
+            traced_joints(w)
         with pytest.raises(eqx.EquinoxRuntimeError, match=f"frame_weights {message}"):
-            eqx.filter_jit(lambda u: jaxmotion.point_cloud_distance(a, window=K, frame_weights=u))(
-                w[:K] if message != "must not all be zero" else np.zeros(K)
-            )
+            traced_frames(w[:K] if message != "must not all be zero" else np.zeros(K))
     with pytest.raises(ValueError, match="joint_weights must be non-negative"):
         jaxmotion.transition_database(
             [a], [pa], [la], window=K, joint_weights=np.r_[-1.0, np.ones(joints - 1)]
