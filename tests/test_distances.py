@@ -416,7 +416,8 @@ def test_bad_input_names_the_parameter(clips):
         "must be finite": np.r_[np.nan, np.ones(joints - 1)],
         "must be non-negative": np.r_[-1.0, np.ones(joints - 1)],
     }
-    # Traced (the weights of a fit), the same checks are run-time errors naming the parameter.
+    # Traced (the weights of a fit), the same checks are run-time errors naming the parameter (equinox's
+    # EquinoxRuntimeError is a RuntimeError).
     traced_joints = eqx.filter_jit(lambda v: jaxmotion.point_cloud_distance(a, window=K, joint_weights=v))
     traced_frames = eqx.filter_jit(lambda u: jaxmotion.point_cloud_distance(a, window=K, frame_weights=u))
     for message, w in bad_weights.items():
@@ -425,9 +426,9 @@ def test_bad_input_names_the_parameter(clips):
                 kernel(a, window=K, joint_weights=w)
             with pytest.raises(ValueError, match=f"frame_weights {message}"):
                 kernel(a, window=K, frame_weights=w[:K] if message != "must not all be zero" else np.zeros(K))
-        with pytest.raises(eqx.EquinoxRuntimeError, match=f"joint_weights {message}"):
+        with pytest.raises(RuntimeError, match=f"joint_weights {message}"):
             traced_joints(w)
-        with pytest.raises(eqx.EquinoxRuntimeError, match=f"frame_weights {message}"):
+        with pytest.raises(RuntimeError, match=f"frame_weights {message}"):
             traced_frames(w[:K] if message != "must not all be zero" else np.zeros(K))
     with pytest.raises(ValueError, match="joint_weights must be non-negative"):
         jaxmotion.transition_database(
