@@ -43,6 +43,7 @@ from ._recovery import recover_path as recover_path
 from ._recovery import specular_system as specular_system
 from ._reflection import FOUND as FOUND
 from ._reflection import NOT_CONVERGED as NOT_CONVERGED
+from ._reflection import NOT_FINITE as NOT_FINITE
 from ._reflection import NOT_VISIBLE as NOT_VISIBLE
 from ._reflection import OUTSIDE_IMAGE as OUTSIDE_IMAGE
 from ._reflection import Projection as Projection

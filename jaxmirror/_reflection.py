@@ -42,12 +42,14 @@ class ProjectionStatus(eqx.Enumeration):
         "The solver found no reflection point (the usual outcome when there is none facing the camera, as for "
         "most points hidden behind the mirror, or when no camera ray reaches the mirror)."
     )
+    not_finite = "The scene point is not finite (NaN or infinite): it was left out of the solve."
 
 
 FOUND = ProjectionStatus.found
 NOT_VISIBLE = ProjectionStatus.not_visible
 OUTSIDE_IMAGE = ProjectionStatus.outside_image
 NOT_CONVERGED = ProjectionStatus.not_converged
+NOT_FINITE = ProjectionStatus.not_finite
 
 
 class Projection(eqx.Module):
@@ -61,8 +63,8 @@ class Projection(eqx.Module):
     - `mirror_points`: `(n, 3)`, the reflection points on the mirror.
     - `image_points`: `(n, 2)`, their metric image coordinates.
     - `ok`: `(n,)`, `status == ProjectionStatus.found`.
-    - `status`: a `ProjectionStatus` per point (`(n,)`): `found`, `not_visible`, `outside_image` or
-      `not_converged`.
+    - `status`: a `ProjectionStatus` per point (`(n,)`): `found`, `not_visible`, `outside_image`,
+      `not_converged` or `not_finite`.
     - `reflection_residual`: `(n,)`, `‖N × ĥ‖`, the sine of the angle between the normal and the bisector.
     - `surface_residual`: `(n,)`, `|F| / ‖∇F‖`, about the distance to the surface in metres.
     - `steps`: `(n,)`, Newton steps taken (search and polish together).
@@ -291,8 +293,9 @@ def forward_project(
     - `fallback`: the fraction of the points (static, in [0, 1]) that may be re-solved with `fallback_solver`;
       0 switches the fallback off.
 
-    **Returns:** a `Projection`. Raises `ValueError` for badly shaped input, and, when called outside a JAX
-    transformation, when no ray of the camera reaches the mirror.
+    **Returns:** a `Projection`. A non-finite scene point gets the status `not_finite` and no derivative
+    (the gradient of a loss that masks it out with `ok` stays finite). Raises `ValueError` for badly shaped
+    input, and, when called outside a JAX transformation, when no ray of the camera reaches the mirror.
     """
     scene_points = float_array(scene_points)
     if scene_points.ndim != 2 or scene_points.shape[1] != 3:
@@ -307,7 +310,7 @@ def forward_project(
             "no camera ray reaches the mirror: the mirror sheet does not face the camera (check the mirror's "
             "parameters and opening, and the camera's centre and rotation)"
         )
-    return _forward_project(
+    return _forward_project_finite(
         camera,
         mirror,
         scene_points,
@@ -317,3 +320,20 @@ def forward_project(
         max_steps=max_steps,
         fallback=fallback,
     )
+
+
+@eqx.filter_jit
+def _forward_project_finite(camera, mirror, scene_points, table, **options):
+    """`_forward_project` of the finite scene points; the others get the status `not_finite`."""
+    finite = jnp.all(jnp.isfinite(scene_points), axis=1)
+    # The first `where` of the double-where pattern: a non-finite point is swapped for a finite one before the
+    # solve, or its NaN would reach the derivatives of every parameter (through the unselected branch of the
+    # polish's guard, where a zero cotangent times a NaN Jacobian is NaN), even of a loss that masks it out.
+    stand_in = scene_points[jnp.argmax(finite)]
+    stand_in = jnp.where(jnp.all(jnp.isfinite(stand_in)), stand_in, 0.0)
+    projection = _forward_project(
+        camera, mirror, jnp.where(finite[:, None], scene_points, stand_in[None, :]), table, **options
+    )
+    # (Enumeration.where takes a scalar predicate.)
+    status = jax.vmap(lambda f, s: ProjectionStatus.where(f, s, NOT_FINITE))(finite, projection.status)
+    return eqx.tree_at(lambda p: (p.ok, p.status), projection, (status == FOUND, status))

@@ -210,3 +210,44 @@ def test_jit_vmap_and_a_plain_loop_agree():
     mapped = jax.vmap(single)(few)
     np.testing.assert_allclose(loop, batched.mirror_points[:6], rtol=0, atol=1e-15)
     np.testing.assert_allclose(mapped, batched.mirror_points[:6], rtol=0, atol=1e-15)
+
+
+def test_non_finite_scene_points_are_flagged_and_out_of_the_gradient():
+    """NaN and infinite scene points get `not_finite`, leave the other points' projections alone, and add
+    nothing (in particular no NaN) to the gradient of a loss that masks them out with `ok`: the reference is
+    the same loss with those points replaced by finite ones and given zero weight."""
+    camera, mirror = jm.rigs.rig("hyperboloid", off_axis=True)
+    scene = _scene(1)
+    weights = np.random.default_rng(5).normal(size=(N, 2))
+    bad = [3, 10, 40]
+    corrupted = scene.copy()
+    corrupted[3, 1], corrupted[10, 2], corrupted[40] = np.nan, np.inf, -np.inf
+    clean = scene.copy()
+    clean[bad] = scene[0]
+    clean_weights = weights.copy()
+    clean_weights[bad] = 0.0
+    pr = jm.forward_project(camera, mirror, corrupted)
+    reference = jm.forward_project(camera, mirror, clean)
+    assert np.asarray(pr.status == jm.NOT_FINITE)[bad].all()
+    assert not np.asarray(pr.ok)[bad].any()
+    good = np.setdiff1d(np.arange(N), bad)
+    assert np.asarray(reference.ok)[good].all()
+    np.testing.assert_array_equal(np.asarray(pr.ok)[good], True)
+    np.testing.assert_allclose(np.asarray(pr.image_points)[good], np.asarray(reference.image_points)[good])
+    for field in (pr.mirror_points, pr.image_points, pr.reflection_residual, pr.surface_residual):
+        assert bool(jnp.all(jnp.isfinite(field)))
+    args = [mirror.A, mirror.B, mirror.C, camera.centre]
+    grads = _gradient(camera, *args, jnp.asarray(corrupted), jnp.asarray(weights))
+    expected = _gradient(camera, *args, jnp.asarray(clean), jnp.asarray(clean_weights))
+    for g, e in zip(grads, expected, strict=True):
+        assert bool(jnp.all(jnp.isfinite(g)))
+        np.testing.assert_allclose(g, e, rtol=1e-12, atol=1e-300)
+    # the scene points' own gradient is zero at the non-finite ones, finite everywhere
+    scene_grad = jax.grad(
+        lambda s: jnp.sum(
+            jnp.where((pr := jm.forward_project(camera, mirror, s)).ok[:, None], pr.image_points, 0.0)
+            * weights
+        )
+    )(jnp.asarray(corrupted))
+    assert bool(jnp.all(jnp.isfinite(scene_grad)))
+    np.testing.assert_array_equal(np.asarray(scene_grad)[bad], 0.0)
