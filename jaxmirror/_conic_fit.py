@@ -134,7 +134,7 @@ def _camera_rays(camera: Camera, image_points: Float[ArrayLike, "n 2"], pixels: 
 
 
 class _Start(eqx.Module):
-    u: Float[Array, " k"]
+    u: Float[Array, "*starts k"]  # batched over starts where several are tried
     frame: CentredFrame
 
 
@@ -402,8 +402,9 @@ class LiteralConicFit(eqx.Module):
 @eqx.filter_jit
 def conic_from_three_points(
     camera: Camera,
-    image_points: Float[ArrayLike, "3 2"],
-    scene_points: Float[ArrayLike, "3 3"],
+    # Any count: the body says the paper's system takes exactly three points.
+    image_points: Float[ArrayLike, "n 2"],
+    scene_points: Float[ArrayLike, "n 3"],
     *,
     init: Conic | None = None,
     starts: int = 12,
