@@ -330,7 +330,7 @@ def _forward_project_finite(camera, mirror, scene_points, table, **options):
     # solve, or its NaN would reach the derivatives of every parameter (through the unselected branch of the
     # polish's guard, where a zero cotangent times a NaN Jacobian is NaN), even of a loss that masks it out.
     stand_in = scene_points[jnp.argmax(finite)]
-    stand_in = jnp.where(jnp.all(jnp.isfinite(stand_in)), stand_in, 0.0)
+    stand_in = jax.lax.stop_gradient(jnp.where(jnp.all(jnp.isfinite(stand_in)), stand_in, 0.0))
     projection = _forward_project(
         camera, mirror, jnp.where(finite[:, None], scene_points, stand_in[None, :]), table, **options
     )
