@@ -37,6 +37,7 @@ from ._mirrors import MirrorOfRevolution as MirrorOfRevolution
 from ._mirrors import Polynomial as Polynomial
 from ._mirrors import RevolutionSurface as RevolutionSurface
 from ._recovery import Recovery as Recovery
+from ._recovery import RecoveryResult as RecoveryResult
 from ._recovery import paper_system as paper_system
 from ._recovery import recover_curve as recover_curve
 from ._recovery import recover_path as recover_path

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._camera import Camera
 from ._flow import savitzky_golay
@@ -247,6 +247,20 @@ class _Samples(eqx.Module):
         return w @ self.m[index], w @ self.m_dot[index], w @ self.scene_points[index]
 
 
+class RecoveryResult(eqx.Enumeration):
+    """The outcome of a `recover_curve` (compare with `==`: `out.result == RecoveryResult.successful`)."""
+
+    successful = "Every sample was recovered from finite data."
+    non_finite_input = (
+        "An image point, flow or scene point, or the start `x0`, is NaN or infinite: the samples whose "
+        "integration reaches it (from a little before it to the end of the curve) are not valid."
+    )
+    non_finite_solution = (
+        "The integration gave a non-finite mirror point (a camera ray grazing the mirror?): that sample and "
+        "every later one are not valid."
+    )
+
+
 class Recovery(eqx.Module):
     """Mirror points recovered along an image curve, with the conditioning of the system that gave them.
 
@@ -262,6 +276,9 @@ class Recovery(eqx.Module):
     - `reflection_cosine`: `⟨N, Vr⟩` with `N` from the law of reflection at the recovered point; near zero the
       ray grazes the mirror and the depth is ill-determined, `(n,)`.
     (The last four are `None` when `recover_curve` ran with `diagnostics=False`.)
+    - `valid`: whether each sample was recovered from finite data and is finite, `(n,)`. Where it is false
+      every field holds a finite stand-in without meaning, and carries no derivative.
+    - `result`: a `RecoveryResult`: `successful` when every sample is valid, else why not.
     - `method`: the system that was integrated.
     """
 
@@ -272,6 +289,8 @@ class Recovery(eqx.Module):
     rank: Int[Array, " n"] | None
     condition: Float[Array, " n"] | None
     reflection_cosine: Float[Array, " n"] | None
+    valid: Bool[Array, " n"]
+    result: RecoveryResult
     method: str = eqx.field(static=True)
 
 
@@ -289,6 +308,38 @@ def _metric_data(camera, taus, image_points, scene_points, image_flow, *, pixels
         image_flow = image_flow * camera.pixel_pitch
     scene_aligned = scene_points @ camera.rotation  # rows: Rᵀ P
     return _Samples(taus, image_points, image_flow, scene_aligned)
+
+
+def _finite_inputs(taus, image_points, scene_points, image_flow, x0, flow_window):
+    """The inputs with the non-finite ones held out, and which samples they leave valid.
+
+    Integration is sequential, so each input from its first non-finite sample on is replaced by its last
+    finite value (the flow by zero: the image point stands still and the integration freezes, finite). A
+    mirror point depends on the samples up to two after it (the cubic stencil), and when the flow is estimated
+    its image points on as far as the Savitzky–Golay window reaches; those must be finite for it to be valid.
+    The stand-ins carry no derivative (the first `where` of the double-where pattern)."""
+    n = taus.shape[0]
+    start_finite = jnp.all(jnp.isfinite(x0))
+    reach = jnp.minimum(jnp.arange(n) + 2, n - 1)
+
+    def hold(a, stand_in=None):
+        keep = (jnp.cumsum(~jnp.all(jnp.isfinite(a), axis=1)) == 0) & start_finite
+        last = jnp.maximum(jnp.sum(keep) - 1, 0)
+        value = a[last] if stand_in is None else stand_in
+        held = jax.lax.stop_gradient(jnp.where(keep[last], value, jnp.zeros_like(value)))
+        return jnp.where(keep[:, None], a, held[None, :]), keep
+
+    image_points, keep_image = hold(image_points)
+    scene_points, keep_scene = hold(scene_points)
+    valid = keep_scene[reach]
+    if image_flow is None:
+        valid = valid & keep_image[jnp.clip(reach - flow_window // 2, 0, n - flow_window) + flow_window - 1]
+    else:
+        image_flow, keep_flow = hold(image_flow, jnp.zeros_like(image_flow[0]))
+        valid = valid & keep_image[reach] & keep_flow[reach]
+    # A non-finite start: the stand-in is the origin, the data all held.
+    x0 = jnp.where(start_finite, x0, jnp.zeros_like(x0))
+    return image_points, scene_points, image_flow, x0, valid
 
 
 def _vector_field(method, centre, focal):
@@ -404,7 +455,14 @@ def recover_curve(
         image_flow = jnp.asarray(image_flow, dtype=float)
         _check("image_flow", image_flow, (n, 2))
     taus = eqx.error_if(
-        taus, jnp.any(jnp.diff(taus) <= 0), "recover_curve: `taus` must be strictly increasing"
+        taus,
+        ~jnp.all(jnp.isfinite(taus)) | ~jnp.all(jnp.diff(taus) > 0),
+        "recover_curve: `taus` must be finite and strictly increasing",
+    )
+    if image_flow is None and not (isinstance(flow_window, int) and 0 < flow_window <= n):
+        raise ValueError(f"recover_curve: `flow_window` must be an int in [1, {n}], got {flow_window!r}")
+    image_points, scene_points, image_flow, x0, valid_input = _finite_inputs(
+        taus, image_points, scene_points, image_flow, x0, flow_window
     )
     data = _metric_data(
         camera,
@@ -422,13 +480,31 @@ def recover_curve(
         method, data, camera.rotation.T @ x0, centre, focal, steps=steps, checkpoint=checkpoint
     )
     world = points @ camera.rotation.T
-    if not diagnostics:
-        return Recovery(
-            taus, world, safe_norm(world - camera.centre[None, :]), None, None, None, None, method
-        )
-    sv, rank, condition, cosine = _diagnostics(method, data, points, centre, focal, rank_rtol)
+    # A non-finite point (from finite data) and every later one are not valid; they read as zero.
+    finite = jnp.cumsum(~jnp.all(jnp.isfinite(world), axis=1)) == 0
+    valid = valid_input & finite
+    result = RecoveryResult.where(
+        jnp.all(valid),
+        RecoveryResult.successful,
+        RecoveryResult.where(
+            jnp.all(valid_input), RecoveryResult.non_finite_solution, RecoveryResult.non_finite_input
+        ),
+    )
+    world = jnp.where(finite[:, None], world, 0.0)
     depths = safe_norm(world - camera.centre[None, :])
-    return Recovery(taus, world, depths, sv, rank, condition, cosine, method)
+    if not diagnostics:
+        return Recovery(taus, world, depths, None, None, None, None, valid, result, method)
+    sv, rank, condition, cosine = _diagnostics(method, data, points, centre, focal, rank_rtol)
+    sv = jnp.where(finite[:, None], sv, 0.0)
+    rank = jnp.where(finite, rank, 0)
+    condition = jnp.where(finite, condition, jnp.inf)
+    cosine = jnp.where(finite, cosine, 0.0)
+    return Recovery(taus, world, depths, sv, rank, condition, cosine, valid, result, method)
+
+
+def _next_start(out: Recovery) -> Float[Array, "3"]:
+    """The last mirror point of a piece, as the next piece's start: NaN (so not valid) where it is not valid."""
+    return jnp.where(out.valid[-1], out.mirror_points[-1], jnp.nan)
 
 
 @eqx.filter_jit
@@ -472,7 +548,7 @@ def recover_path(
             out = recover_curve(
                 camera, taus, image_points, scene_points, start, image_flow=image_flow, **options
             )
-            return out.mirror_points[-1], out
+            return _next_start(out), out
 
         _, recovered = jax.lax.scan(body, start, stacked)
         return tuple(jax.tree_util.tree_map(lambda a, k=k: a[k], recovered) for k in range(len(pieces)))
@@ -481,5 +557,5 @@ def recover_path(
         out.append(
             recover_curve(camera, taus, image_points, scene_points, start, image_flow=image_flow, **options)
         )
-        start = out[-1].mirror_points[-1]
+        start = _next_start(out[-1])
     return tuple(out)

@@ -198,3 +198,52 @@ def test_bad_input_names_the_parameter():
         jm.recover_curve(*good[:4], jnp.ones(2))
     with pytest.raises(_SHAPE_ERRORS, match="taus"):
         jm.recover_curve(camera, taus[:3], jnp.zeros((3, 2)), jnp.ones((3, 3)), jnp.ones(3))
+
+
+def test_non_finite_input_is_flagged_and_out_of_results_and_gradients():
+    """A NaN pixel (flow estimated), a NaN scene point or a NaN start: the samples that depend on it are not
+    valid, the result says why, every field is finite, the valid samples are those of the clean recovery
+    bit for bit, and the gradient of a loss masked by `valid` is the clean one's with the same mask."""
+    camera, mirror = rigs.rig("sphere", off_axis=True)
+    x, scene, m, _, _ = reflected_scene(camera, mirror, TAUS)
+    pixels = np.asarray(jax.vmap(camera.metric_to_pixel)(m))
+    weights = np.random.default_rng(2).normal(size=(TAUS.shape[0], 3))
+    window, bad = 9, 40
+
+    def run(pixels, scene, x0):
+        return jm.recover_curve(camera, TAUS, pixels, scene, x0, flow_window=window)
+
+    def loss(x0, pixels, scene, mask):
+        out = run(pixels, scene, x0)
+        return jnp.sum(jnp.where(mask[:, None], out.mirror_points, 0.0) * weights)
+
+    clean = run(pixels, scene, x[0])
+    assert clean.result == jm.RecoveryResult.successful and bool(jnp.all(clean.valid))
+    nan_pixel = pixels.copy()
+    nan_pixel[bad, 0] = np.nan
+    nan_scene = np.asarray(scene).copy()
+    nan_scene[bad, 2] = np.inf
+    # The last valid sample: the cubic stencil reads two samples ahead, the flow window 4 more for pixels.
+    for data, first_invalid in (((nan_pixel, scene), bad - 2 - window // 2), ((pixels, nan_scene), bad - 2)):
+        out = run(*data, x[0])
+        assert out.result == jm.RecoveryResult.non_finite_input
+        np.testing.assert_array_equal(out.valid, np.arange(TAUS.shape[0]) < first_invalid)
+        for field in (out.mirror_points, out.depths, out.singular_values, out.reflection_cosine):
+            assert bool(jnp.all(jnp.isfinite(field)))
+        np.testing.assert_array_equal(out.mirror_points[:first_invalid], clean.mirror_points[:first_invalid])
+        g = jax.grad(loss)(x[0], *data, out.valid)
+        reference = jax.grad(loss)(x[0], pixels, scene, out.valid)
+        assert bool(jnp.all(jnp.isfinite(g)))
+        np.testing.assert_allclose(g, reference, rtol=1e-12)
+    start = run(pixels, scene, jnp.full(3, jnp.nan))
+    assert start.result == jm.RecoveryResult.non_finite_input and not bool(jnp.any(start.valid))
+    assert bool(jnp.all(jnp.isfinite(start.mirror_points)))
+    # recover_path: a piece that ends invalid makes every later piece invalid.
+    pieces = [(TAUS, nan_pixel, scene, None), (TAUS, pixels, scene, None)]
+    first, second = jm.recover_path(camera, pieces, x[0], flow_window=window)
+    assert not bool(first.valid[-1]) and not bool(jnp.any(second.valid))
+    # A NaN τ fails the strictly-increasing check.
+    taus = np.asarray(TAUS).copy()
+    taus[10] = np.nan
+    with pytest.raises(Exception, match="finite and strictly increasing"):
+        jm.recover_curve(camera, taus, pixels, scene, x[0], flow_window=window)
