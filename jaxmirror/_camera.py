@@ -4,7 +4,10 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._misc import check_shape, float_array, is_concrete, unit
+from ._misc import check_finite, check_shape, float_array, is_concrete, unit
+
+# The largest entry of RᵀR − I accepted for a rotation matrix.
+_ROTATION_TOLERANCE = 1e-6
 
 
 class Camera(eqx.Module):
@@ -27,6 +30,8 @@ class Camera(eqx.Module):
     - `rotation`: camera-to-world rotation, shape `(3, 3)`; its columns are the camera axes in world
       coordinates (default the identity).
     - `image_size`: `(width, height)` in pixels, or `None` for an unbounded image plane. Static.
+
+    Concrete parameters that are not finite (NaN, ±∞) raise `ValueError` naming the field.
     """
 
     focal_length: Float[Array, ""] = eqx.field(converter=float_array)
@@ -47,13 +52,21 @@ class Camera(eqx.Module):
         if self.image_size is not None:
             if len(self.image_size) != 2 or min(self.image_size) <= 0:
                 raise ValueError(f"image_size must be (width, height) > 0 pixels, got {self.image_size}")
+        check_finite(
+            "Camera",
+            focal_length=self.focal_length,
+            principal_point=self.principal_point,
+            pixel_pitch=self.pixel_pitch,
+            centre=self.centre,
+            rotation=self.rotation,
+        )
         if is_concrete(self.focal_length) and not self.focal_length > 0:
             raise ValueError(f"focal_length must be positive, got {self.focal_length}")
         if is_concrete(self.pixel_pitch) and not self.pixel_pitch > 0:
             raise ValueError(f"pixel_pitch must be positive, got {self.pixel_pitch}")
         if is_concrete(self.rotation):
             err = jnp.max(jnp.abs(self.rotation.T @ self.rotation - jnp.eye(3)))
-            if not err < 1e-6 or not jnp.linalg.det(self.rotation) > 0:
+            if not err < _ROTATION_TOLERANCE or not jnp.linalg.det(self.rotation) > 0:
                 raise ValueError(f"rotation must be a proper rotation matrix, got {self.rotation}")
 
     def pixel_to_metric(self, uv: Float[ArrayLike, "2"]) -> Float[Array, "2"]:

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._misc import check_shape, float_array, is_concrete, safe_sqrt, unit
+from ._misc import check_finite, check_shape, float_array, is_concrete, safe_sqrt, unit
 
 
 class MirrorOfRevolution(eqx.Module):
@@ -123,8 +123,8 @@ class Conic(MirrorOfRevolution):
     - `A`, `B`, `C`: the coefficients (B in metres, C in square metres).
     - `opening`: `+1` or `-1` (static), see above.
 
-    Parameters that describe no such mirror (an empty ellipsoid, a cone, a cylinder, a paraboloid opening the
-    other way) raise `ValueError` when they are concrete.
+    Parameters that describe no such mirror (not finite, an empty ellipsoid, a cone, a cylinder, a paraboloid
+    opening the other way) raise `ValueError` when they are concrete.
     """
 
     A: Float[Array, ""] = eqx.field(converter=float_array)
@@ -137,6 +137,7 @@ class Conic(MirrorOfRevolution):
             check_shape(name, getattr(self, name), ())
         if self.opening not in (1, -1):
             raise ValueError(f"opening must be +1 or -1, got {self.opening!r}")
+        check_finite("Conic", A=self.A, B=self.B, C=self.C)
         if is_concrete(self.A, self.B, self.C):
             self._classify()
 
@@ -332,6 +333,7 @@ class Polynomial(eqx.Module):
     def __check_init__(self):
         if self.coefficients.ndim != 1 or self.coefficients.shape[0] < 1:
             raise ValueError(f"coefficients must have shape (k,), k ≥ 1, got {self.coefficients.shape}")
+        check_finite("Polynomial", coefficients=self.coefficients)
 
     def __call__(self, s: Float[ArrayLike, ""]) -> Float[Array, ""]:
         return jnp.polyval(self.coefficients[::-1], s)
@@ -367,6 +369,7 @@ class RevolutionSurface(MirrorOfRevolution):
 
     def __check_init__(self):
         check_shape("radius", self.radius, ())
+        check_finite("RevolutionSurface", radius=self.radius)
         if is_concrete(self.radius) and not self.radius > 0:
             raise ValueError(f"radius must be positive, got {self.radius}")
         if not callable(self.profile):

@@ -28,6 +28,13 @@ def all_finite(*xs) -> bool:
     return all(bool(jnp.all(jnp.isfinite(x))) for x in xs if is_concrete(x))
 
 
+def check_finite(owner: str, **fields) -> None:
+    """Raise `ValueError` naming the field unless each concrete one of `fields` is finite (tracers pass)."""
+    for name, x in fields.items():
+        if not all_finite(x):
+            raise ValueError(f"{owner}: `{name}` must be finite, got {x}")
+
+
 def check_shape(name: str, x: Array, shape: tuple[int, ...]) -> None:
     """Raise `ValueError` naming `name` unless `x.shape == shape`."""
     if x.shape != shape:
@@ -126,3 +133,21 @@ def check_points(image_points, scene_points, minimum: int, name: str) -> tuple[A
             "unknowns)"
         )
     return image_points, scene_points
+
+
+def finite_points(image_points: Array, scene_points: Array) -> tuple[Array, Array, Array]:
+    """Non-finite pairs of image and scene points swapped for a finite pair, and which pairs were finite.
+
+    The stand-in is the first finite pair (the origin if there is none) and carries no derivative: the first
+    `where` of the double-where pattern, so that a NaN reaches neither a solve nor a gradient.
+
+    **Returns:** `(image_points, scene_points, finite)`, `finite` of shape `(n,)`.
+    """
+    finite = jnp.all(jnp.isfinite(image_points), axis=1) & jnp.all(jnp.isfinite(scene_points), axis=1)
+    first = jnp.argmax(finite)
+
+    def swap(x):
+        stand_in = jax.lax.stop_gradient(jnp.where(finite[first], x[first], jnp.zeros_like(x[first])))
+        return jnp.where(finite[:, None], x, stand_in[None, :])
+
+    return swap(image_points), swap(scene_points), finite

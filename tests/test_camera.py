@@ -84,8 +84,20 @@ def test_project_is_differentiable_in_the_centre():
         (dict(focal_length=8e-3, rotation=2 * np.eye(3)), "rotation"),
         (dict(focal_length=8e-3, image_size=(0, 5)), "image_size"),
         (dict(focal_length=8e-3, principal_point=(1.0, 2.0, 3.0)), "principal_point"),
+        # non-finite parameters, refused at construction (they would fail later, far from the cause)
+        (dict(focal_length=np.inf), "`focal_length` must be finite"),
+        (dict(focal_length=8e-3, pixel_pitch=np.inf), "`pixel_pitch` must be finite"),
+        (dict(focal_length=8e-3, centre=(0.0, np.nan, 0.0)), "`centre` must be finite"),
+        (dict(focal_length=8e-3, principal_point=(np.nan, 2.0)), "`principal_point` must be finite"),
+        (dict(focal_length=8e-3, rotation=np.full((3, 3), np.nan)), "`rotation` must be finite"),
     ],
 )
 def test_bad_parameters_raise_naming_them(kwargs, name):
     with pytest.raises(ValueError, match=name):
         jm.Camera(**kwargs)
+
+
+def test_traced_parameters_are_not_checked_by_value():
+    """Under a transformation the values are unknown: a NaN focal length passes construction there."""
+    out = jax.jit(lambda f: jm.Camera(focal_length=f).focal_length)(jnp.nan)
+    assert bool(jnp.isnan(out))

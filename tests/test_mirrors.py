@@ -142,6 +142,12 @@ def test_revolution_surface_matches_the_equivalent_conic():
         (lambda: jm.RevolutionSurface(lambda s: jnp.stack([s, s]), 0.03), "profile"),
         (lambda: jm.RevolutionSurface.polynomial((0.06, 1.0), -0.03), "radius"),
         (lambda: jm.Conic.ellipsoid(0.1, 0.04, 0.03).foci, "oblate"),
+        # non-finite parameters: refused, not classified (NaN once read as a one-sheet hyperboloid)
+        (lambda: jm.Conic(jnp.nan, -0.06, 0.002), "`A` must be finite"),
+        (lambda: jm.Conic(-1.0, jnp.inf, 0.002), "`B` must be finite"),
+        (lambda: jm.Conic(-1.0, -0.06, -jnp.inf), "`C` must be finite"),
+        (lambda: jm.RevolutionSurface.polynomial((0.06, 1.0), jnp.inf), "`radius` must be finite"),
+        (lambda: jm.Polynomial((0.06, jnp.nan)), "`coefficients` must be finite"),
     ],
 )
 def test_invalid_mirrors_raise_value_error(make, match):
@@ -168,3 +174,8 @@ def test_conic_is_traceable_and_differentiable():
         dn[i] = dn[i] - h
         np.testing.assert_allclose(g[i], (f(tuple(up)) - f(tuple(dn))) / (2 * h), rtol=1e-5)
     assert jnp.isfinite(jax.jit(f)(params))
+
+
+def test_traced_conic_parameters_are_not_checked_by_value():
+    out = jax.jit(lambda a: jm.Conic(a, -0.06, 0.002).A)(jnp.nan)
+    assert bool(jnp.isnan(out))
