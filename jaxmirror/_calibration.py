@@ -22,10 +22,17 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from ._camera import Camera
 from ._conic_fit import FitResult
 from ._mirrors import Conic
-from ._misc import CentredFrame, check_points, safe_sqrt
+from ._misc import CentredFrame, check_points, finite_points, safe_sqrt
 from ._reflection import forward_project
 
 _LEVENBERG_MARQUARDT = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
+_LOSSES = ("squared", "huber", "cauchy")
+# With a robust loss, a seen point whose residual exceeds this many `loss_scale`s is an outlier.
+_OUTLIER_SCALES = 3.0
+# Below this s = ‖r‖²/δ², the Cauchy factor √(log(1 + s)/s) is its series 1 − s/4 (no 0/0, exact to 1e-16).
+_CAUCHY_SERIES = 1e-8
+# Singular values of J below this fraction of the largest count as zero in (JᵀJ)⁻¹.
+_SINGULAR_RTOL = 1e-15
 _CAMERA_PARAMETERS = {"centre": ("c1", "c2", "c3"), "focal_length": ("f",)}
 
 
@@ -98,10 +105,25 @@ def _jacobian(theta, camera, conic, scene_points, names, projection_options):
     return jacobian, predicted, ok
 
 
+def _robust(loss: str, scale, r: Float[Array, "n 2"]) -> Float[Array, "n 2"]:
+    """Per-point residuals rescaled so that their sum of squares is the robust cost: `r √(ρ(s)/s)`,
+    `s = ‖r‖²/δ²`, with ρ(s) = s (squared), 2√s − 1 beyond s = 1 (Huber), log(1 + s) (Cauchy)."""
+    if loss == "squared":
+        return r
+    s = jnp.sum(r * r, axis=1) / scale**2
+    small = s <= _CAUCHY_SERIES if loss == "cauchy" else s <= 1.0
+    t = jnp.where(small, 1.0, s)  # the second `where`'s safe argument
+    if loss == "huber":
+        factor = jnp.sqrt((2 * jnp.sqrt(t) - 1) / t)
+    else:
+        factor = jnp.sqrt(jnp.log1p(t) / t)
+    return r * jnp.where(small, 1.0 if loss == "huber" else 1.0 - s / 4, factor)[:, None]
+
+
 def _inverse_normal_matrix(jacobian: Float[ArrayLike, "m p"]) -> tuple[Float[Array, "p p"], Float[Array, ""]]:
     """(JᵀJ)⁻¹ by the SVD of J (infinite where J has no rank), and J's condition number."""
     _, s, vt = jnp.linalg.svd(jacobian, full_matrices=False)
-    positive = s > s[0] * 1e-15
+    positive = s > s[0] * _SINGULAR_RTOL
     inverse_squares = jnp.where(positive, 1.0 / jnp.where(positive, s, 1.0) ** 2, jnp.inf)
     covariance = (vt.T * inverse_squares[None, :]) @ vt
     # A rank-deficient J leaves an infinite variance along its null space, which 0·∞ would turn into NaN.
@@ -119,18 +141,24 @@ class Calibration(eqx.Module):
     - `camera`: the camera with the estimated centre and focal length (the input camera otherwise).
     - `parameters`: the estimated physical parameters, shape `(p,)`, in the order of `names`.
     - `names`: `("A", "B", "C")`, then `"c1", "c2", "c3"` and `"f"` for the camera parameters fitted (static).
-    - `residuals`: predicted minus observed pixels at the estimate, shape `(n, 2)`. This field and those
-      below it to `relative_sd` are statistics of the fit: they carry no derivatives (`parameters`, `conic`
-      and `camera` do).
-    - `rms_residual`: their root mean square per coordinate, in pixels.
-    - `covariance`: σ̂² (JᵀJ)⁻¹ at the estimate, σ̂² = ‖r‖² / (2n − p), shape `(p, p)`.
-    - `condition_number`: of J (physical parameters).
+    - `residuals`: predicted minus observed pixels at the estimate, shape `(n, 2)` (zero where a point is
+      not seen). This field and those below it to `chi2_p_value` are statistics of the fit: they carry no
+      derivatives (`parameters`, `conic` and `camera` do). They are over the `inliers` only.
+    - `rms_residual`: the inliers' root mean square residual per coordinate, in pixels.
+    - `covariance`: σ̂² (JᵀJ)⁻¹ at the estimate over the inliers' rows of J, σ̂² = ‖r‖² / (2k − p) for k
+      inliers (σ² from `noise` when it is given), shape `(p, p)`.
+    - `condition_number`: of J (physical parameters, inliers' rows).
     - `visible`: `(n,)`, whether each scene point is seen at the estimate.
+    - `inliers`: `(n,)`, the points the statistics use: those finite and seen, and with a robust `loss` only
+      those whose residual is at most 3 `loss_scale`.
     - `relative_sd`: the standard deviations of A, B, C from `covariance`, relative to their estimates,
       shape `(3,)`.
+    - `chi2_p_value`: with `noise` given, the probability that χ² with 2k − p degrees of freedom exceeds
+      the inliers' Σ‖r‖²/σ² (NaN-free; 1 without `noise`).
     - `result`: a `FitResult`: the solver's result, `rank_deficient` where J has no full rank, `not_visible`
       where a scene point is not seen at the estimate, `poorly_determined` where a `relative_sd` exceeds
-      `max_relative_sd`.
+      `max_relative_sd`, `inconsistent_residuals` where `chi2_p_value` is below `chi2_level`,
+      `non_finite_input` where an image or scene point is NaN or infinite (it is left out of the fit).
     - `num_steps`: the solver's steps.
     """
 
@@ -143,7 +171,9 @@ class Calibration(eqx.Module):
     covariance: Float[Array, "p p"]
     condition_number: Float[Array, ""]
     visible: Bool[Array, " n"]
+    inliers: Bool[Array, " n"]
     relative_sd: Float[Array, " 3"]
+    chi2_p_value: Float[Array, ""]
     result: FitResult
     num_steps: Int[Array, ""]
 
@@ -160,6 +190,10 @@ def calibrate_conic(
     max_steps: int = 256,
     max_condition: float = 1e12,
     max_relative_sd: float = 0.5,
+    loss: str = "squared",
+    loss_scale: float = 1.0,
+    noise: float | None = None,
+    chi2_level: float = 1e-3,
     grid: int = 16,
     throw: bool = True,
 ) -> Calibration:
@@ -184,6 +218,15 @@ def calibrate_conic(
       above this gives `FitResult.poorly_determined`. With a camera on the mirror's axis and one scene curve
       the cost has a long flat valley: the solver walks far along it (a few hundred steps) to a minimum that
       may be several times the true A away, and this result says so.
+    - `loss`: `"squared"` (least squares: the maximum likelihood estimate for Gaussian noise), or a robust
+      loss of each point's residual norm, `"huber"` or `"cauchy"` (as scipy's `least_squares`), which bounds
+      (Huber) or removes (Cauchy) the pull of gross outliers; minimised by the same solver through the
+      residuals `r √(ρ(s)/s)`, `s = ‖r‖²/loss_scale²`.
+    - `loss_scale`: the robust loss's scale δ in pixels (static): residuals well beyond it count less.
+      About 2–3 times the pixel noise.
+    - `noise`: the pixel noise's standard deviation, if known: then the inliers' residuals are tested against
+      it (χ², `chi2_p_value`) and the covariance uses it.
+    - `chi2_level`: a `chi2_p_value` below this gives `FitResult.inconsistent_residuals`.
     - `grid`: `forward_project`'s initial-guess grid.
     - `throw`: raise (as optimistix does) when `result` is not `FitResult.successful`; pass `False` to get the
       `Calibration` with its `result` instead (for example under `vmap`, where one failure raises for all).
@@ -193,7 +236,16 @@ def calibrate_conic(
     A `Calibration`: the estimate, its residuals, a covariance from JᵀJ, and the result.
     """
     image_points, scene_points = check_points(image_points, scene_points, 1, "calibrate_conic")
+    if not isinstance(init, Conic):
+        raise ValueError(f"calibrate_conic: `init` must be a Conic, got {type(init).__name__}")
+    if loss not in _LOSSES:
+        raise ValueError(f"calibrate_conic: `loss` must be one of {_LOSSES}, got {loss!r}")
+    if not loss_scale > 0:
+        raise ValueError(f"calibrate_conic: `loss_scale` must be positive, got {loss_scale}")
+    if noise is not None and not noise > 0:
+        raise ValueError(f"calibrate_conic: `noise` must be positive, got {noise}")
     names = _names(tuple(fit_camera))
+    image_points, scene_points, finite = finite_points(image_points, scene_points)
     n, p = image_points.shape[0], len(names)
     if 2 * n < p:
         raise ValueError(f"calibrate_conic: {n} points give {2 * n} residuals for {p} parameters {names}")
@@ -203,13 +255,16 @@ def calibrate_conic(
     frame = CentredFrame.of(start.mirror_points, camera.centre)
     scaling = jax.lax.stop_gradient(_Scaling(frame, camera.focal_length, theta0, names))
 
-    context = jax.lax.stop_gradient((scaling, camera, init))
+    context = jax.lax.stop_gradient((scaling, camera, init, finite))
 
     def raw(u, observed, scene, context):
-        scaling, camera, init = context
+        scaling, camera, init, finite = context
         predicted, ok = _reprojection(scaling.to_physical(u), camera, init, scene, names, options)
-        # An unseen point has no prediction; it drops out of the sum and the result reports it.
-        return jnp.where(ok[:, None], predicted - observed, 0.0).reshape(-1), ok
+        # An unseen point has no prediction, a non-finite one was swapped for a stand-in: they drop out of the
+        # sum and the result reports them.
+        ok = ok & finite
+        r = jnp.where(ok[:, None], predicted - observed, 0.0)
+        return _robust(loss, loss_scale, r).reshape(-1), (ok, r)
 
     # optimistix linearises the residuals (jax.linearize), and partial evaluation through forward_project's
     # implicit solve trips a lineax non-finite check; Jacobian-vector products built from jacfwd do not.
@@ -219,22 +274,24 @@ def calibrate_conic(
         return raw(u, observed, scene, context)[0]
 
     def with_value(*primals):
-        out, ok = raw(*primals)
-        return out, (out, ok)
+        out, aux = raw(*primals)
+        return out, (out, aux)
 
     def reprojection_jvp(primals, tangents):
         d_observed = tangents[1]
         # the context (3) is held fixed (stop_gradient); one jacfwd gives the value and both Jacobians
         argnums = tuple(k for k in (0, 2) if not isinstance(tangents[k], SymbolicZero))
         if argnums:
-            jacobians, (out, ok) = jax.jacfwd(with_value, argnums=argnums, has_aux=True)(*primals)
+            jacobians, (out, (ok, r)) = jax.jacfwd(with_value, argnums=argnums, has_aux=True)(*primals)
         else:
-            (out, ok), jacobians = raw(*primals), ()
+            (out, (ok, r)), jacobians = raw(*primals), ()
         tangent = jnp.zeros_like(out)
         for k, jacobian in zip(argnums, jacobians, strict=True):
             tangent = tangent + jacobian.reshape(out.shape[0], -1) @ tangents[k].reshape(-1)
         if not isinstance(d_observed, SymbolicZero):
-            tangent = tangent - jnp.where(ok[:, None], d_observed, 0.0).reshape(-1)
+            # the residuals depend on the observations through r = predicted − observed only
+            d_r = -jnp.where(ok[:, None], d_observed, 0.0)
+            tangent = tangent + jax.jvp(lambda r: _robust(loss, loss_scale, r), (r,), (d_r,))[1].reshape(-1)
         return out, tangent
 
     reprojection_residuals.defjvp(reprojection_jvp, symbolic_zeros=True)
@@ -253,10 +310,21 @@ def calibrate_conic(
     jacobian, predicted, visible = _jacobian(
         *jax.lax.stop_gradient((theta, camera, init, scene_points)), names, options
     )
-    r = predicted - jax.lax.stop_gradient(image_points)
-    covariance, condition = _inverse_normal_matrix(jacobian)
-    dof = max(2 * n - p, 1)
-    covariance = covariance * jnp.sum(r * r) / dof
+    # The statistics are over the inliers: an unseen point has no residual (its prediction is the solver's
+    # leftover), and with a robust loss the outliers it discounts are left out too.
+    r = jnp.where(visible[:, None], predicted - jax.lax.stop_gradient(image_points), 0.0)
+    inliers = visible & finite
+    if loss != "squared":
+        inliers = inliers & (jnp.sum(r * r, axis=1) <= (_OUTLIER_SCALES * loss_scale) ** 2)
+    r = jnp.where(inliers[:, None], r, 0.0)
+    rows = jnp.repeat(inliers, 2)
+    covariance, condition = _inverse_normal_matrix(jnp.where(rows[:, None], jacobian, 0.0))
+    k = jnp.sum(inliers)
+    dof = jnp.maximum(2 * k - p, 1)
+    chi2 = jnp.sum(r * r) / (1.0 if noise is None else noise**2)
+    variance = chi2 / dof if noise is None else noise**2
+    covariance = covariance * variance
+    chi2_p_value = jnp.asarray(1.0) if noise is None else jax.scipy.special.gammaincc(dof / 2, chi2 / 2)
     abc = jnp.abs(theta[:3])
     relative_sd = jnp.sqrt(jnp.diagonal(covariance)[:3]) / jnp.where(abc > 0, abc, 1.0)
     result = FitResult.promote(solution.result)
@@ -269,6 +337,12 @@ def calibrate_conic(
         result,
         FitResult.poorly_determined,
     )
+    result = FitResult.where(
+        (chi2_p_value >= chi2_level) | (result != FitResult.successful),
+        result,
+        FitResult.inconsistent_residuals,
+    )
+    result = FitResult.where(jnp.all(finite), result, FitResult.non_finite_input)
     fitted_camera, conic = _rebuild(theta, camera, init, names)
     calibration = Calibration(
         conic,
@@ -276,11 +350,13 @@ def calibrate_conic(
         theta,
         names,
         r,
-        jnp.sqrt(jnp.mean(r * r)),
+        jnp.sqrt(jnp.sum(r * r) / jnp.maximum(2 * k, 1)),
         covariance,
         condition,
         visible,
+        inliers,
         relative_sd,
+        chi2_p_value,
         result,
         solution.stats["num_steps"],
     )

@@ -24,7 +24,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._camera import Camera
 from ._mirrors import Conic
-from ._misc import CentredFrame, check_points, safe_norm, unit
+from ._misc import CentredFrame, check_points, finite_points, safe_norm, unit
 from ._reflection import bisector
 
 _DOGLEG = optx.Dogleg(rtol=1e-10, atol=1e-10, linear_solver=lx.SVD())
@@ -47,6 +47,14 @@ class FitResult(optx.RESULTS):  # pyright: ignore
         "`max_relative_sd` of |A|, |B| or |C|: the data do not determine the conic (for example a single scene "
         "curve seen by a camera on the mirror's axis, where every reflection lies in its ray's meridional "
         "plane), and the estimate may be far from the truth."
+    )
+    inconsistent_residuals = (
+        "The residuals are too large for the stated pixel noise (a χ² test of the inliers' residuals against "
+        "`noise`, at level `chi2_level`): gross outliers, a wrong model, or a noise level set too low."
+    )
+    non_finite_input = (
+        "An image point or a scene point is NaN or infinite: such points were left out (swapped for a finite "
+        "one), so the fit is not that of the data given."
     )
 
 
@@ -286,7 +294,8 @@ class ConicFit(eqx.Module):
     - `heights`: the heights x3_j of the mirror points (the paper's unknown depths), shape `(n,)`.
     - `mirror_points`: the mirror points x_j on the camera rays, shape `(n, 3)`.
     - `result`: a `FitResult`: `FitResult.successful` only when the solver converged, the Jacobian has full
-      rank and every reflection is visible.
+      rank and every reflection is visible; `non_finite_input` when a point is NaN or infinite (the fit is
+      then that of the other points, with the first finite one counted again in its place).
     - `solver_result`: what optimistix's solver itself reported.
     - `condition_number`: of the Jacobian of the residuals at the solution (in the centred frame).
     - `singular_values`: of that Jacobian, largest first.
@@ -354,6 +363,9 @@ def conic_from_points(
     A `ConicFit`: the conic, the heights, the mirror points, the result and the condition number.
     """
     image_points, scene_points = check_points(image_points, scene_points, 2, "conic_from_points")
+    if init is not None and not isinstance(init, Conic):
+        raise ValueError(f"conic_from_points: `init` must be a Conic or None, got {type(init).__name__}")
+    image_points, scene_points, finite = finite_points(image_points, scene_points)
     if starts < (1 if init is None else 0):
         raise ValueError(
             f"conic_from_points: `starts` must be at least {1 if init is None else 0}, got {starts}"
@@ -364,7 +376,7 @@ def conic_from_points(
         Conic(*solved.abc, opening=data.opening),
         solved.heights,
         solved.mirror_points,
-        solved.result,
+        FitResult.where(jnp.all(finite), solved.result, FitResult.non_finite_input),
         solved.solver_result,
         solved.condition_number,
         solved.singular_values,

@@ -126,3 +126,54 @@ def test_bad_input(rig):
         jm.calibrate_conic(camera, pixels, scene, init=init, fit_camera=("skew",))
     with pytest.raises(ValueError, match="residuals for 7 parameters"):
         jm.calibrate_conic(camera, pixels[:3], scene[:3], init=init, fit_camera=("centre", "focal_length"))
+
+
+@pytest.fixture(scope="module")
+def outlier_data():
+    """One curve of 200 points at 0.5 px seen off the axis, and the same with +50 px on every 20th point."""
+    camera, mirror = jm.rigs.rig("ellipsoid", off_axis=True)
+    scene = jax.vmap(jm.rigs.segment())(jnp.linspace(0.0, 1.0, 200))
+    noisy = _pixels(camera, mirror, scene) + 0.5 * jax.random.normal(jax.random.key(7), (200, 2))
+    bad = np.zeros(200, bool)
+    bad[::20] = True
+    corrupted = noisy.at[bad, 0].add(50.0)
+    init = jm.Conic(mirror.A * 1.05, mirror.B * 1.01, mirror.C * 0.99)
+    return camera, scene, noisy, corrupted, bad, init
+
+
+def test_gross_outliers_are_flagged_by_chi2_and_removed_by_a_robust_loss(outlier_data):
+    """Least squares on 5 % gross outliers fails the χ² test against the stated noise (and is far off);
+    the Cauchy loss recovers the clean fit, within a fraction of its standard deviation, and passes it."""
+    camera, scene, noisy, corrupted, bad, init = outlier_data
+    options = dict(init=init, noise=0.5, throw=False)
+    clean = jm.calibrate_conic(camera, noisy, scene, **options)
+    assert clean.result == jm.FitResult.successful and float(clean.chi2_p_value) > 1e-3
+    sd = np.asarray(clean.relative_sd) * np.abs(np.asarray(clean.parameters))
+    # the χ² of 400 − 3 degrees of freedom has a standard deviation of 28: the clean rms is 0.5 px ± 4 %
+    assert 0.45 < float(clean.rms_residual) < 0.55
+    plain = jm.calibrate_conic(camera, corrupted, scene, **options)
+    assert plain.result == jm.FitResult.inconsistent_residuals
+    assert float(plain.chi2_p_value) < 1e-100
+    assert np.max(np.abs(np.asarray(plain.parameters - clean.parameters)) / sd) > 3
+    for loss in ("cauchy", "huber"):
+        robust = jm.calibrate_conic(camera, corrupted, scene, loss=loss, loss_scale=1.5, **options)
+        assert robust.result == jm.FitResult.successful, loss
+        np.testing.assert_array_equal(robust.inliers, ~bad)
+        error = np.abs(np.asarray(robust.parameters - clean.parameters)) / sd
+        print(loss, error, float(robust.rms_residual), float(robust.chi2_p_value))
+        assert error.max() < (0.2 if loss == "cauchy" else 1.0), loss
+        assert 0.45 < float(robust.rms_residual) < 0.55
+
+
+def test_statistics_leave_out_unseen_points(rig):
+    """A scene point inside the mirror is never seen: the result says so, and the residual statistics of
+    noise-free data stay at rounding level instead of taking the solver's leftover for that point."""
+    camera, mirror, scene, pixels, init = rig
+    hidden = scene.at[3].set(jnp.array([0.0, 0.0, float(mirror.centre)]))
+    calibration = jm.calibrate_conic(camera, pixels, hidden, init=init, throw=False)
+    assert calibration.result == jm.FitResult.not_visible
+    assert not bool(calibration.visible[3]) and bool(jnp.all(jnp.delete(calibration.visible, 3)))
+    assert float(calibration.rms_residual) < 1e-6
+    np.testing.assert_array_equal(calibration.residuals[3], 0.0)
+    assert bool(jnp.all(jnp.isfinite(calibration.covariance)))
+    assert bool(jnp.all(calibration.relative_sd < 1e-6))

@@ -168,3 +168,22 @@ def test_scene_points_behind_the_mirror_are_not_a_success():
     behind = scene - 2 * jnp.sum((scene - x) * normals, axis=1, keepdims=True) * normals
     fit = jm.conic_from_points(camera, pixels, behind, init=mirror, starts=0, throw=False)
     assert fit.result != jm.FitResult.successful
+
+
+def test_non_finite_points_are_reported_and_left_out():
+    """A NaN pixel or an infinite scene point: the result says so (and throw= raises it), the conic stays
+    finite, and it is the fit of the other points, which, the data being noise-free, is the true mirror."""
+    camera, mirror, pixels, scene, _ = _data("ellipsoid", True)
+    for data in ((pixels.at[4, 1].set(jnp.nan), scene), (pixels, scene.at[7, 0].set(jnp.inf))):
+        fit = jm.conic_from_points(camera, *data, init=mirror, starts=0, throw=False)
+        assert fit.result == jm.FitResult.non_finite_input
+        assert bool(jnp.all(jnp.isfinite(_abc(fit.conic)))) and bool(jnp.all(jnp.isfinite(fit.mirror_points)))
+        np.testing.assert_allclose(_abc(fit.conic), _abc(mirror), rtol=1e-7)
+    with pytest.raises(Exception, match="NaN or infinite"):
+        jm.conic_from_points(camera, pixels.at[4, 1].set(jnp.nan), scene, init=mirror, starts=0)
+
+
+def test_init_must_be_a_conic():
+    camera, mirror, pixels, scene, _ = _data("ellipsoid", True)
+    with pytest.raises(_SHAPE_ERRORS, match="init"):
+        jm.conic_from_points(camera, pixels, scene, init=(mirror.A, mirror.B, mirror.C))
