@@ -37,12 +37,14 @@ from ._mirrors import MirrorOfRevolution as MirrorOfRevolution
 from ._mirrors import Polynomial as Polynomial
 from ._mirrors import RevolutionSurface as RevolutionSurface
 from ._recovery import Recovery as Recovery
+from ._recovery import RecoveryResult as RecoveryResult
 from ._recovery import paper_system as paper_system
 from ._recovery import recover_curve as recover_curve
 from ._recovery import recover_path as recover_path
 from ._recovery import specular_system as specular_system
 from ._reflection import FOUND as FOUND
 from ._reflection import NOT_CONVERGED as NOT_CONVERGED
+from ._reflection import NOT_FINITE as NOT_FINITE
 from ._reflection import NOT_VISIBLE as NOT_VISIBLE
 from ._reflection import OUTSIDE_IMAGE as OUTSIDE_IMAGE
 from ._reflection import Projection as Projection

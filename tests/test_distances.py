@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -351,6 +352,45 @@ def test_momentum_distance_raw_and_heading_invariant(clips):
     assert np.all(np.isfinite(g))
 
 
+def test_momentum_distance_is_nan_only_where_a_momentum_is_not_finite(clips):
+    """Issue #16: a guarded square root used to read NaN as 0, a perfect match."""
+    (a, pa, la), (b, pb, lb) = clips
+    pa, la, lb = pa.copy(), la.copy(), lb.copy()
+    pa[3, 1], la[7, 0], lb[11, 2] = np.nan, np.inf, np.nan
+    lin, ang = jaxmotion.momentum_distance(_momenta(pa, la), _momenta(pb, lb), dtype=jnp.float64)
+    ref_lin = np.linalg.norm(pa[:, None] - pb[None], axis=-1)  # numpy: NaN in, NaN out
+    with np.errstate(invalid="ignore"):
+        ref_ang = np.linalg.norm(la[:, None] - lb[None], axis=-1)
+    ref_ang[7] = np.nan  # inf - finite is inf in numpy; the kernel calls every non-finite input unknown
+    for got, ref in ((lin, ref_lin), (ang, ref_ang)):
+        got = np.asarray(got)
+        assert np.array_equal(np.isnan(got), np.isnan(ref)) and np.isnan(ref).any()
+        assert np.allclose(got[~np.isnan(ref)], ref[~np.isnan(ref)], rtol=1e-12)
+        assert np.all(got[~np.isnan(ref)] > 0)
+    # With alignments: NaN exactly at the pairs that compare a non-finite frame, or whose theta is NaN.
+    _, alignment = jaxmotion.point_cloud_distance(a, b, window=K, return_alignment=True, dtype=jnp.float64)
+    theta = np.asarray(alignment.theta).copy()
+    theta[20, 30] = np.nan
+    lin, ang = jaxmotion.momentum_distance(
+        _momenta(pa, la), _momenta(pb, lb), alignment=theta, offset=0, dtype=jnp.float64
+    )
+    expected = np.zeros(theta.shape, bool)
+    expected[3] = True
+    expected[20, 30] = True
+    assert np.array_equal(np.isnan(np.asarray(lin)), expected)
+    expected[3] = False
+    expected[7], expected[:, 11] = True, True
+    assert np.array_equal(np.isnan(np.asarray(ang)), expected)
+
+    # Gradients of the finite entries, taken through the kernel, are finite (the double `where`).
+    def loss(p, q):
+        d, _ = jaxmotion.momentum_distance(_momenta(p, p), _momenta(q, q), dtype=jnp.float64)
+        return jnp.sum(jnp.where(jnp.isnan(d), 0, d))
+
+    grads = jax.grad(loss, argnums=(0, 1))(jnp.asarray(pa), jnp.asarray(pb))
+    assert np.all(np.isfinite(np.delete(np.asarray(grads[0]), 3, axis=0))) and np.all(np.isfinite(grads[1]))
+
+
 def test_bad_input_names_the_parameter(clips):
     (a, pa, la), _ = clips
     with pytest.raises(ValueError, match="window"):
@@ -369,6 +409,39 @@ def test_bad_input_names_the_parameter(clips):
         jaxmotion.point_cloud_distance(a, window=K, dtype=jnp.float16)
     with pytest.raises(ValueError, match="per_row"):
         jaxmotion.point_cloud_candidates(a, window=K, per_row=0)
+    # Issue #16: weights that are zero in total, NaN or negative gave an all-NaN matrix, or were accepted.
+    joints = a.shape[1]
+    bad_weights = {
+        "must not all be zero": np.zeros(joints),
+        "must be finite": np.r_[np.nan, np.ones(joints - 1)],
+        "must be non-negative": np.r_[-1.0, np.ones(joints - 1)],
+    }
+    # Traced (the weights of a fit), the same checks are run-time errors naming the parameter (equinox's
+    # EquinoxRuntimeError is a RuntimeError).
+    traced_joints = eqx.filter_jit(lambda v: jaxmotion.point_cloud_distance(a, window=K, joint_weights=v))
+    traced_frames = eqx.filter_jit(lambda u: jaxmotion.point_cloud_distance(a, window=K, frame_weights=u))
+    for message, w in bad_weights.items():
+        for kernel in (jaxmotion.point_cloud_distance, jaxmotion.point_cloud_candidates):
+            with pytest.raises(ValueError, match=f"joint_weights {message}"):
+                kernel(a, window=K, joint_weights=w)
+            with pytest.raises(ValueError, match=f"frame_weights {message}"):
+                kernel(a, window=K, frame_weights=w[:K] if message != "must not all be zero" else np.zeros(K))
+        with pytest.raises(RuntimeError, match=f"joint_weights {message}"):
+            traced_joints(w)
+        with pytest.raises(RuntimeError, match=f"frame_weights {message}"):
+            traced_frames(w[:K] if message != "must not all be zero" else np.zeros(K))
+    with pytest.raises(ValueError, match="joint_weights must be non-negative"):
+        jaxmotion.transition_database(
+            [a], [pa], [la], window=K, joint_weights=np.r_[-1.0, np.ones(joints - 1)]
+        )
+    # A single zero weight (a joint left out) is allowed: D then equals the matrix without that joint.
+    one_out = np.r_[0.0, np.ones(joints - 1)]
+    np.testing.assert_allclose(
+        jaxmotion.point_cloud_distance(a, window=K, joint_weights=one_out, dtype=jnp.float64),
+        jaxmotion.point_cloud_distance(a[:, 1:], window=K, joint_weights=one_out[1:], dtype=jnp.float64),
+        rtol=1e-9,
+        atol=1e-12,
+    )
     with pytest.raises(ValueError, match="offset"):
         jaxmotion.momentum_distance(
             _momenta(pa, la), _momenta(pa, la), alignment=jnp.zeros((50, 50)), offset=10
@@ -477,3 +550,70 @@ def test_rows_split_over_two_processes_with_jax_distributed(clips, tmp_path):
     windows = a.shape[0] - K + 1
     assert covered[0][0] == 0 and covered[-1][1] >= windows
     assert all(x[1] == y[0] for x, y in zip(covered, covered[1:], strict=False)), covered
+
+
+@pytest.mark.parametrize(("same", "tile"), [(False, (7, 5)), (True, 7)])
+def test_a_non_finite_frame_is_confined_to_the_pairs_whose_windows_hold_it(clips, same, tile):
+    """Issue #16: one NaN coordinate used to make every entry NaN (the height offset and the tiles' origins
+    sum over all frames), so no candidate survived anywhere. Tiles of 7 (square: the symmetric path) and
+    (7, 5) put the frame's windows across tile borders."""
+    (a, _, _), (b, _, _) = clips
+    a, b = a[:36], b[:40]
+    b = a if same else b
+    bad_a, bad_b = a.copy(), b.copy()
+    bad_a[20, 4, 1] = np.nan
+    if not same:
+        bad_b[33, 0, 0] = np.inf
+    else:
+        bad_b = bad_a
+    ref, theta, x0, z0 = brute_force(a, b, K)  # the clean clips, pair by pair
+    held = lambda frame, n: (np.arange(n) <= frame) & (np.arange(n) > frame - K)
+    rows = held(20, ref.shape[0])
+    cols = held(20, ref.shape[1]) if same else held(33, ref.shape[1])
+    unknown = rows[:, None] | cols[None, :]
+    expected = np.where(unknown, np.inf, ref)
+    d, alignment = jaxmotion.point_cloud_distance(
+        bad_a, None if same else bad_b, window=K, return_alignment=True, dtype=jnp.float64, tile=tile
+    )
+    d = np.asarray(d)
+    assert np.array_equal(np.isposinf(d), unknown) and not np.isnan(d).any()
+    assert np.max(np.abs(d[~unknown] - ref[~unknown])) < 1e-10 * np.median(ref)
+    for got, want in ((alignment.theta, theta), (alignment.x0, x0), (alignment.z0, z0)):
+        got = np.asarray(got)
+        assert np.array_equal(np.isnan(got), unknown)
+        assert np.max(np.abs(wrap(got - want))[~unknown]) < 1e-9
+    d32 = jaxmotion.point_cloud_distance(bad_a, None if same else bad_b, window=K, tile=tile)
+    assert np.array_equal(np.isposinf(np.asarray(d32)), unknown)
+
+    # Gradients: those of the finite entries equal the clean clips' (the same entries, summed).
+    weights = jnp.asarray(np.random.default_rng(3).uniform(0.5, 1.5, a.shape[1]))
+
+    def loss(v, p, q):
+        out = jaxmotion.point_cloud_distance(p, q, window=K, joint_weights=v, dtype=jnp.float64, tile=tile)
+        return jnp.sum(jnp.where(unknown, 0, out))
+
+    bad_b_arg, b_arg = (None, None) if same else (bad_b, b)
+    g_bad = jax.grad(loss, argnums=(0, 1))(weights, bad_a, bad_b_arg)
+    g_clean = jax.grad(loss, argnums=(0, 1))(weights, a, b_arg)
+    assert np.all(np.isfinite(g_bad[0])) and np.all(np.isfinite(g_bad[1]))
+    np.testing.assert_allclose(g_bad[0], g_clean[0], rtol=1e-9)
+
+    # Candidates: the local minima of the confined matrix; rows holding the frame have none.
+    threshold = float(np.quantile(ref, 0.6))
+    exclude = 1 if same else 0
+    found = jaxmotion.point_cloud_candidates(
+        bad_a,
+        None if same else bad_b,
+        window=K,
+        per_row=3,
+        threshold=threshold,
+        exclude=exclude,
+        tile=9 if same else (9, 8),
+        dtype=jnp.float64,
+    )
+    want = brute_candidates(expected, 3, threshold, "2d", exclude)
+    assert sum(len(r) for r in want) > 3 and all(not want[i] for i in np.flatnonzero(rows))
+    for i, row in enumerate(want):
+        assert list(found.index[i, : len(row)]) == [j for _, j in row]
+        assert np.all(found.index[i, len(row) :] == -1)
+        assert np.allclose(found.distance[i, : len(row)], [x for x, _ in row], rtol=1e-9)
