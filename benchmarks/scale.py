@@ -141,12 +141,16 @@ def main(argv=None):
             flush=True,
         )
     for a, b in zip(rows, rows[1:], strict=False):
+        if b["frames"] == a["frames"]:
+            # A size run again (e.g. with the compilation cache warm): the ratio of the runs, no exponent.
+            print(f"again {a['frames']}: time ratio {b['seconds'] / a['seconds']:.2f}")
+            continue
         ratio = math.log(b["frames"] / a["frames"])
         print(
             f"growth {a['frames']} -> {b['frames']}: time exponent {math.log(b['seconds'] / a['seconds']) / ratio:.2f}, "
             f"memory exponent {math.log(b['peak_rss_mib'] / a['peak_rss_mib']) / ratio:.2f}"
         )
-    if len(rows) >= 2:
+    if len(rows) >= 2 and rows[-1]["frames"] != rows[0]["frames"]:
         print(
             f"memory ratio {rows[-1]['frames']} / {rows[0]['frames']}: {rows[-1]['peak_rss_mib'] / rows[0]['peak_rss_mib']:.1f}x"
         )
