@@ -255,10 +255,12 @@ def window_layout(clip_frames: tuple[int, ...], window: int) -> tuple[np.ndarray
     return clip_of[keep], starts[keep], keep
 
 
+@eqx.filter_jit
 def transition_mask(database: TransitionDatabase, thresholds: Thresholds) -> Bool[Array, "w w"]:
     """Transition candidates: local minima of the normalised distance, within all thresholds, allowed.
 
-    Minima are taken within each clip pair's block of the matrix; jit-able, and vmap-able over batched
+    Minima are taken within each clip pair's block of the matrix; compiled (one compilation per database
+    shape: run eagerly, its dozen W × W operations cost 3.4-4.4 s at 3856 windows), and vmap-able over batched
     `thresholds`.
 
     **Arguments:**
