@@ -183,3 +183,40 @@ def test_turning_limits_are_the_best_simple_cycles(small):
     assert best[1.0] > 0 and best[-1.0] > 0
     assert limits.right_curvature == pytest.approx(best[1.0], abs=1e-6)
     assert limits.left_curvature == pytest.approx(best[-1.0], abs=1e-6)
+
+
+def _deviation(path: np.ndarray, root: np.ndarray) -> tuple[float, float]:
+    """Mean and largest distance from the root to the polyline (densely sampled)."""
+    dense = np.concatenate([np.linspace(a, b, 200) for a, b in zip(path[:-1], path[1:], strict=True)])
+    distance = np.min(np.linalg.norm(root[:, None] - dense[None], axis=-1), axis=1)
+    return float(distance.mean()), float(distance.max())
+
+
+def test_branch_and_bound_follows_an_s_curve_better_than_greedy(small):
+    source, db, graph, tables = small
+    limits = ps.turning_limits(graph, tables)
+    # An S: 4 m curving left, then 4 m curving right, at 0.2 rad/m, within what the graph sustains.
+    kappa = 0.2
+    assert limits.left_curvature > kappa and limits.right_curvature > kappa
+    s = np.linspace(0, 4, 40)
+    heading = np.concatenate([kappa * s, kappa * (4 - s[1:])])
+    step = np.diff(np.concatenate([[0.0], s, 4 + s[1:]]))[1:]
+    xz = np.concatenate(
+        [
+            [[0.0, 0.0]],
+            np.cumsum(step[:, None] * np.stack([np.cos(heading[:-1]), np.sin(heading[:-1])], -1), 0),
+        ]
+    )
+    found = ps.branch_and_bound_walk(graph, db, source, xz, start=0, horizon=30, keep=10)
+    greedy = jaxmotion.follow_path(graph, db, source, xz, start=0, horizon=3)
+    ours, theirs = (
+        _deviation(
+            xz, np.asarray(jaxmotion.synthesize(source, db, graph, w).motion.root_translation)[:, [0, 2]]
+        )
+        for w in (found.walk, greedy)
+    )
+    print(
+        f"branch and bound: mean {ours[0]:.3f} m, max {ours[1]:.3f} m; greedy: {theirs[0]:.3f}, {theirs[1]:.3f}"
+    )
+    assert found.optimal == found.searches
+    assert ours[0] < 0.15 and ours[1] < 0.5 and ours[0] < theirs[0]
