@@ -1,12 +1,22 @@
-"""Motion synthesis from a motion graph of the CMU walks: the graph drawn, a random walk and a path-following
-walk blended as Kovar et al. do and written as BVH, and an animated stick figure of the path walk (GIF).
+"""Motion synthesis from a motion graph of the CMU walks: the graph drawn, a random walk and walks that follow
+three floor paths (Kovar's branch and bound, beside the greedy lookahead), blended as Kovar et al. do and
+written as BVH, and an animated stick figure of the first path walk (GIF).
 
 Protocol. The database of `threshold_study` (30 fps, windows of 10 frames); the hybrid metric at the middle of
 each of its threshold ranges; the graph pruned to its largest strongly connected component. The random walk
-is seeded (`--seed`); the path walk follows a quarter circle of 5 m radius then a straight line on the floor.
-The turn is to the walker's right (towards -z from +x): nine of the ten CMU walks veer that way (by 2-37
-degrees), so the graph can turn right but hardly left.
+is seeded (`--seed`). The paths: a quarter circle of 5 m radius then a straight line ("demo"), a full circle
+of 3 m radius, and a zig-zag of 3 m legs at ±35 degrees. The turns of the first two are to the walker's right
+(towards -z from +x): nine of the ten CMU walks veer that way (by 2-37 degrees), so the graph can turn right
+but hardly left; the zig-zag needs both. Branch and bound compares walks of one second (30 frames) and keeps
+their first 10 frames; greedy looks 3 edges ahead. Deviation: distance of each root position to the
+polyline. How tightly the graph can turn: the largest mean curvature of its cycles to each side
+(`turning_limits`), beside what each path needs (its heading change over 1 m of arc).
+
+Kovar et al. give no numbers for this; the issue's target is a mean deviation under 0.15 m and a maximum
+under 0.5 m where the database can turn that tightly.
 """
+
+import time
 
 import numpy as np
 
@@ -88,6 +98,130 @@ def joint_jumps(synthesis):
     return float(jump[touches].max()), float(jump[~touches].max())
 
 
+def paths(quick: bool) -> dict[str, np.ndarray]:
+    """The three floor paths (x, z), metres, each starting at the origin heading along +x."""
+    arc = np.linspace(0, np.pi / 2, 30)
+    curve = np.stack([5.0 * np.sin(arc), -5.0 * (1 - np.cos(arc))], axis=1)
+    straight = curve[-1] + np.linspace(0, 1, 10)[1:, None] * np.array([0.0, -1.0 if quick else -4.0])
+    turn = np.linspace(0, np.pi if quick else 2 * np.pi, 120)
+    circle = np.stack([3.0 * np.sin(turn), -3.0 * (1 - np.cos(turn))], axis=1)
+    legs = 2 if quick else 4
+    corners = np.cumsum(
+        [[0.0, 0.0]]
+        + [3.0 * np.array([np.cos(a), np.sin(a)]) for a in np.radians([-35.0, 35.0] * legs)[:legs]],
+        axis=0,
+    )
+    zigzag = np.concatenate(
+        [np.linspace(a, b, 15, endpoint=False) for a, b in zip(corners[:-1], corners[1:], strict=True)]
+        + [corners[-1:]]
+    )
+    return {"demo": np.concatenate([curve, straight]), "circle": circle, "zigzag": zigzag}
+
+
+def deviation(path, root):
+    """Mean, largest and root-mean-square distance of each root position to the polyline (dense samples)."""
+    dense = np.concatenate([np.linspace(a, b, 50) for a, b in zip(path[:-1], path[1:], strict=True)])
+    distance = np.min(np.linalg.norm(root[:, None] - dense[None], axis=-1), axis=1)
+    return float(distance.mean()), float(distance.max()), float(np.sqrt(np.mean(distance**2)))
+
+
+def needed_curvature(path, span=1.0):
+    """The largest heading change per metre over `span` metres of the path, to the right and to the left.
+
+    Positive is a right turn (from +x towards -z), as in `jaxmotion.TurningLimits`.
+    """
+    step = np.diff(path, axis=0)
+    length = np.linalg.norm(step, axis=1)
+    heading = np.unwrap(np.arctan2(step[:, 1], step[:, 0]))
+    s = np.concatenate([[0.0], np.cumsum(length)])[:-1] + length / 2
+    if s[-1] <= span:
+        change = np.array([heading[-1] - heading[0]])
+    else:
+        change = np.interp(s + span, s, heading)[s + span <= s[-1]] - heading[s + span <= s[-1]]
+    # The heading angle atan2(z, x) falls on a right turn.
+    return float(max(-change.min(), 0.0) / span), float(max(change.max(), 0.0) / span)
+
+
+def walk_row(name, walk, graph, out, bvh_folder):
+    """The walk's size and smoothness; written as BVH and read back if `bvh_folder` is given."""
+    inside, outside = joint_jumps(out)
+    row = dict(
+        walk=name,
+        edges=int(walk.edges.size),
+        transitions=int(graph.edge_transition[walk.edges].sum()),
+        frames=out.motion.num_frames,
+        seconds=out.motion.num_frames / out.motion.frame_rate,
+        max_joint_step_blended_m=inside,
+        max_joint_step_unblended_m=outside,
+    )
+    if bvh_folder is not None:
+        back = jaxmotion.load(
+            jaxmotion.write_bvh(bvh_folder / f"{name}.bvh", out.motion), fold_static_root=False
+        )
+        row["bvh_reloaded_frames"] = back.num_frames
+    return row
+
+
+def draw_paths(path, searched, limits):
+    """The three paths on the floor with both searches' root trajectories."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(searched), figsize=(5 * len(searched), 5))
+    for ax, (name, methods) in zip(np.atleast_1d(axes), searched.items(), strict=True):
+        line, _, _ = methods["branch_and_bound"]
+        ax.plot(line[:, 0], line[:, 1], "k--", lw=1.5, label="path")
+        for method, style in (("branch_and_bound", "C0-"), ("greedy", "C1-")):
+            _, root, out = methods[method]
+            mean, largest, _ = deviation(line, root)
+            ax.plot(
+                root[:, 0],
+                root[:, 1],
+                style,
+                lw=1,
+                label=f"{method.replace('_', ' ')}: {mean:.2f} / {largest:.2f} m",
+            )
+            ax.plot(root[out.blended, 0], root[out.blended, 1], ".", ms=1.5, color="r")
+        ax.set(xlabel="x [m]", ylabel="z [m]", aspect="equal", title=f"{name} (mean / max deviation)")
+        ax.legend(fontsize=8)
+    fig.suptitle(
+        f"root on the floor (red: blended frames); the graph sustains turns of radius {limits.right_radius:.1f} m "
+        f"right, {limits.left_radius:.1f} m left"
+    )
+    return _common.savefig(fig, path)
+
+
+def write_summary(path, rows, limits):
+    """The study's section of the results page."""
+    lines = [
+        "## Motion synthesis: walks that follow a path (Kovar's branch and bound)",
+        "",
+        "![paths](paths_floor.png)",
+        "",
+        f"The graph's cycles sustain turns of radius {limits.right_radius:.2f} m to the right and "
+        f"{limits.left_radius:.2f} m to the left (largest mean curvature {limits.right_curvature:.3f} and "
+        f"{limits.left_curvature:.3f} rad/m).",
+        "",
+        "| path | method | mean dev. [m] | max dev. [m] | end miss [m] | needs R / L [rad/m] | turnable | time [s] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if "path" not in r:
+            continue
+        lines.append(
+            f"| {r['path']} | {r['method'].replace('_', ' ')} | {r['mean_deviation_m']:.3f} | "
+            f"{r['max_deviation_m']:.3f} | {r['end_miss_m']:.2f} | {r['needs_right_rad_per_m']:.2f} / "
+            f"{r['needs_left_rad_per_m']:.2f} | {'yes' if r['turnable'] else 'no'} | {r['search_s']:.1f} |"
+        )
+    lines += [
+        "",
+        "Target (issue 20): mean deviation < 0.15 m and maximum < 0.5 m where the database can turn that "
+        "tightly. Times on a shared 2-core CPU. Walks as BVH: `*_branch_and_bound.bvh`, `random.bvh`.",
+        "",
+    ]
+    path.write_text("\n".join(lines))
+    return path
+
+
 def main(argv=None):
     args = _common.parse(_common.parser("synthesis_demo", __doc__.splitlines()[0]), argv)
     data = jaxmotion.mocap_dir(args.data)
@@ -98,61 +232,68 @@ def main(argv=None):
     graph, pruning = jaxmotion.prune(jaxmotion.motion_graph(db, jaxmotion.transition_mask(db, tau)))
     draw_graph(args.out / "graph.png", graph, pruning, [m.name for m in motions])
 
-    rows = []
     random = jaxmotion.random_walk(graph, steps=40 if args.quick else 150, seed=args.seed)
-    arc = np.linspace(0, np.pi / 2, 30)
-    radius = 5.0
-    curve = np.stack([radius * np.sin(arc), -radius * (1 - np.cos(arc))], axis=1)
-    straight = curve[-1] + np.linspace(0, 1, 10)[1:, None] * np.array([0.0, -1.0 if args.quick else -4.0])
-    path = np.concatenate([curve, straight])
-    walks = {"random": random, "path": jaxmotion.follow_path(graph, db, source, path, start=0, horizon=3)}
-    syntheses = {}
-    for name, walk in _common.progress(walks.items(), desc="synthesis", total=len(walks)):
-        out = jaxmotion.synthesize(source, db, graph, walk)
-        syntheses[name] = out
-        bvh = jaxmotion.write_bvh(args.out / f"{name}_walk.bvh", out.motion)
-        back = jaxmotion.load(bvh, fold_static_root=False)
-        inside, outside = joint_jumps(out)
-        root = np.asarray(out.motion.root_translation)[:, [0, 2]]
-        row = dict(
-            walk=name,
-            edges=int(walk.edges.size),
-            transitions=int(graph.edge_transition[walk.edges].sum()),
-            frames=out.motion.num_frames,
-            seconds=out.motion.num_frames / out.motion.frame_rate,
-            reloaded_frames=back.num_frames,
-            max_joint_step_blended_m=inside,
-            max_joint_step_unblended_m=outside,
-            path_deviation_rms_m=float("nan"),
-        )
-        if name == "path":
-            # Distance of each root position to the polyline path (dense samples of it).
-            dense = np.concatenate([np.linspace(a, b, 50) for a, b in zip(path[:-1], path[1:], strict=True)])
-            dist = np.min(np.linalg.norm(root[:, None] - dense[None], axis=-1), axis=1)
-            row["path_deviation_rms_m"] = float(np.sqrt(np.mean(dist**2)))
-        rows.append(row)
-    _common.write_csv(args.out / "walks.csv", rows)
+    syntheses = {"random": jaxmotion.synthesize(source, db, graph, random)}
+    rows = [walk_row("random", random, graph, syntheses["random"], args.out)]
+    tables = jaxmotion.edge_trajectories(graph, db, source)
+    limits = jaxmotion.turning_limits(graph, tables)
+    searched = {}
+    for name, path in _common.progress(paths(args.quick).items(), desc="paths", total=3):
+        need_right, need_left = needed_curvature(path)
+        for method in ("branch_and_bound", "greedy"):
+            start = time.perf_counter()
+            if method == "greedy":
+                walk, extra = jaxmotion.follow_path(graph, db, source, path, start=0, horizon=3), {}
+            else:
+                found = jaxmotion.branch_and_bound_walk(graph, db, source, path, start=0, horizon=30, keep=10)
+                walk = found.walk
+                extra = dict(
+                    searches=found.searches, optimal_searches=found.optimal, expansions=found.expansions
+                )
+            seconds = time.perf_counter() - start
+            out = jaxmotion.synthesize(source, db, graph, walk)
+            key = f"{name}_{method}"
+            syntheses[key] = out
+            root = np.asarray(out.motion.root_translation)[:, [0, 2]]
+            mean, largest, rms = deviation(path, root)
+            row = walk_row(key, walk, graph, out, args.out if method == "branch_and_bound" else None)
+            row.update(
+                path=name,
+                method=method,
+                path_length_m=float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1))),
+                mean_deviation_m=mean,
+                max_deviation_m=largest,
+                rms_deviation_m=rms,
+                end_miss_m=float(np.linalg.norm(root[-1] - path[-1])),
+                search_s=seconds,
+                needs_right_rad_per_m=need_right,
+                needs_left_rad_per_m=need_left,
+                graph_right_rad_per_m=limits.right_curvature,
+                graph_left_rad_per_m=limits.left_curvature,
+                turnable=bool(need_right <= limits.right_curvature and need_left <= limits.left_curvature),
+                **extra,
+            )
+            rows.append(row)
+            searched.setdefault(name, {})[method] = (path, root, out)
+    columns = dict.fromkeys(k for r in rows for k in r)
+    _common.write_csv(args.out / "walks.csv", [{**columns, **r} for r in rows])
+    draw_paths(args.out / "paths_floor.png", searched, limits)
 
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 5))
-    ax.plot(path[:, 0], path[:, 1], "k--", label="path")
-    for name, out in syntheses.items():
-        root = np.asarray(out.motion.root_translation)
-        ax.plot(root[:, 0], root[:, 2], label=f"{name} walk")
-        ax.plot(root[out.blended, 0], root[out.blended, 2], ".", ms=2, color="r")
-    ax.set(xlabel="x [m]", ylabel="z [m]", aspect="equal", title="root on the floor (red: blended frames)")
-    ax.legend()
-    _common.savefig(fig, args.out / "walks_floor.png")
-
-    motion = syntheses["path"].motion
+    motion = syntheses["demo_branch_and_bound"].motion
     frames = np.arange(0, motion.num_frames, 2)[: 60 if args.quick else 300]
     stick_gif(args.out / "path_walk.gif", motion, frames, fps=15)
+    write_summary(args.out / "summary.md", rows, limits)
     for r in rows:
         print(
-            f"{r['walk']}: {r['edges']} edges ({r['transitions']} transitions), {r['seconds']:.1f} s, BVH reloads "
-            f"{r['reloaded_frames']} frames; largest joint step {r['max_joint_step_blended_m']:.4f} m in blends, "
-            f"{r['max_joint_step_unblended_m']:.4f} m elsewhere; path deviation {r['path_deviation_rms_m']:.3f} m"
+            f"{r['walk']}: {r['edges']} edges ({r['transitions']} transitions), {r['seconds']:.1f} s; largest joint "
+            f"step {r['max_joint_step_blended_m']:.4f} m in blends, {r['max_joint_step_unblended_m']:.4f} m "
+            f"elsewhere"
+            + (
+                f"; deviation mean {r['mean_deviation_m']:.3f} m, max {r['max_deviation_m']:.3f} m, end "
+                f"{r['end_miss_m']:.2f} m off ({r['search_s']:.1f} s)"
+                if "path" in r
+                else ""
+            )
         )
     return rows
 

@@ -74,6 +74,16 @@ from ._momentum import momentum as momentum
 from ._motion import Motion as Motion
 from ._motion import Skeleton as Skeleton
 from ._motion import load as load
+from ._path_search import EdgeTrajectories as EdgeTrajectories
+from ._path_search import PathFollowing as PathFollowing
+from ._path_search import TurningLimits as TurningLimits
+from ._path_search import WalkSearch as WalkSearch
+from ._path_search import branch_and_bound_walk as branch_and_bound_walk
+from ._path_search import edge_trajectories as edge_trajectories
+from ._path_search import place_on_path as place_on_path
+from ._path_search import search_walk as search_walk
+from ._path_search import turning_limits as turning_limits
+from ._path_search import walk_error as walk_error
 from ._synthesis import Synthesis as Synthesis
 from ._synthesis import Walk as Walk
 from ._synthesis import blend_frames as blend_frames
