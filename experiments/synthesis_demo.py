@@ -22,7 +22,7 @@ import numpy as np
 
 import jaxmotion
 from experiments import _common
-from experiments.threshold_study import build_database, load_clips, threshold_ranges
+from experiments.threshold_study import build_database, load_clips
 
 
 def draw_graph(path, graph, pruning, names):
@@ -190,44 +190,69 @@ def draw_paths(path, searched, limits):
     return _common.savefig(fig, path)
 
 
-def write_summary(path, rows, limits):
+def write_summary(out, rows, limits, clips):
     """The study's section of the results page."""
-    lines = [
-        "## Motion synthesis: walks that follow a path (Kovar's branch and bound)",
-        "",
-        "![paths](paths_floor.png)",
-        "",
-        f"The graph's cycles sustain turns of radius {limits.right_radius:.2f} m to the right and "
-        f"{limits.left_radius:.2f} m to the left (largest mean curvature {limits.right_curvature:.3f} and "
-        f"{limits.left_curvature:.3f} rad/m).",
-        "",
-        "| path | method | mean dev. [m] | max dev. [m] | end miss [m] | needs R / L [rad/m] | turnable | time [s] |",
-        "|---|---|---|---|---|---|---|---|",
+    table = [
+        {
+            "path": r["path"],
+            "method": r["method"].replace("_", " "),
+            "mean dev. [m]": round(r["mean_deviation_m"], 3),
+            "max dev. [m]": round(r["max_deviation_m"], 3),
+            "end miss [m]": round(r["end_miss_m"], 2),
+            "needs R / L [rad/m]": f"{r['needs_right_rad_per_m']:.2f} / {r['needs_left_rad_per_m']:.2f}",
+            "turnable": "yes" if r["turnable"] else "no",
+            "target met": "yes" if r["mean_deviation_m"] < 0.15 and r["max_deviation_m"] < 0.5 else "no",
+            "time [s]": round(r["search_s"], 1),
+        }
+        for r in rows
+        if "path" in r
     ]
-    for r in rows:
-        if "path" not in r:
-            continue
-        lines.append(
-            f"| {r['path']} | {r['method'].replace('_', ' ')} | {r['mean_deviation_m']:.3f} | "
-            f"{r['max_deviation_m']:.3f} | {r['end_miss_m']:.2f} | {r['needs_right_rad_per_m']:.2f} / "
-            f"{r['needs_left_rad_per_m']:.2f} | {'yes' if r['turnable'] else 'no'} | {r['search_s']:.1f} |"
-        )
-    lines += [
-        "",
-        "Target (issue 20): mean deviation < 0.15 m and maximum < 0.5 m where the database can turn that "
-        "tightly. Times on a shared 2-core CPU. Walks as BVH: `*_branch_and_bound.bvh`, `random.bvh`.",
-        "",
+    smooth = [
+        {
+            k: r[k]
+            for k in (
+                "walk",
+                "transitions",
+                "seconds",
+                "max_joint_step_blended_m",
+                "max_joint_step_unblended_m",
+            )
+        }
+        for r in rows
     ]
-    path.write_text("\n".join(lines))
-    return path
+    return _common.write_summary(
+        out,
+        "Motion synthesis: walks that follow a path (Kovar's branch and bound)",
+        [
+            f"The hybrid-metric motion graph of {clips} CMU walks (pruned to its largest strongly connected "
+            "component), a seeded random walk and walks along three floor paths (a quarter circle of 5 m radius "
+            "then a straight line, a circle of 3 m radius, a zig-zag of 3 m legs at ±35°), found by Kovar's "
+            "branch and bound (`follow_path`'s default: walks of 30 frames compared, their first 10 kept) beside "
+            "the greedy 3-edge lookahead, blended over each transition as Kovar et al. do and written as BVH "
+            "(`*_branch_and_bound.bvh`, `random.bvh`, read back by `load`).",
+            "![paths](paths_floor.png) ![motion graph](graph.png) ![path walk](path_walk.gif)",
+            f"The graph's cycles sustain turns of radius {limits.right_radius:.2f} m to the right and "
+            f"{limits.left_radius:.2f} m to the left (largest mean curvature {limits.right_curvature:.3f} and "
+            f"{limits.left_curvature:.3f} rad/m, `turning_limits`); a path is *turnable* when its sharpest "
+            "heading change per metre (over 1 m of arc) is within both.",
+            _common.markdown_table(table),
+            "Kovar et al. (2002) give no deviation figures; the target (issue 20) is a mean deviation < 0.15 m "
+            "and a maximum < 0.5 m where the database can turn that tightly. Where a path needs sharper turns "
+            "than any cycle of the graph sustains, no walk can follow it and the deviation measures the graph, "
+            "not the search. Times on a shared 2-core CPU.",
+            "Blends against the clips (largest joint step per frame inside blends against elsewhere):",
+            _common.markdown_table(smooth),
+            "Table: [walks.csv](walks.csv).",
+        ],
+    )
 
 
 def main(argv=None):
     args = _common.parse(_common.parser("synthesis_demo", __doc__.splitlines()[0]), argv)
     data = jaxmotion.mocap_dir(args.data)
-    motions = load_clips(data / "cmu16", "*.amc", 4 if args.quick else None)
+    motions = load_clips(data / "cmu16", "*.amc*", 4 if args.quick else None)
     source, db = build_database(motions)
-    ranges = threshold_ranges(db, 3)
+    ranges = jaxmotion.threshold_ranges(db, 3)
     tau = jaxmotion.Thresholds(*(float(ranges[k][1]) for k in ("point_cloud", "linear", "angular")))
     graph, pruning = jaxmotion.prune(jaxmotion.motion_graph(db, jaxmotion.transition_mask(db, tau)))
     draw_graph(args.out / "graph.png", graph, pruning, [m.name for m in motions])
@@ -243,7 +268,8 @@ def main(argv=None):
         for method in ("branch_and_bound", "greedy"):
             start = time.perf_counter()
             if method == "greedy":
-                walk, extra = jaxmotion.follow_path(graph, db, source, path, start=0, horizon=3), {}
+                walk = jaxmotion.follow_path(graph, db, source, path, start=0, method="greedy", horizon=3)
+                extra = {}
             else:
                 found = jaxmotion.branch_and_bound_walk(graph, db, source, path, start=0, horizon=30, keep=10)
                 walk = found.walk
@@ -280,9 +306,10 @@ def main(argv=None):
     draw_paths(args.out / "paths_floor.png", searched, limits)
 
     motion = syntheses["demo_branch_and_bound"].motion
-    frames = np.arange(0, motion.num_frames, 2)[: 60 if args.quick else 300]
+    # The GIF's matplotlib frames are much of this study's time: 8 s of the walk by default, 20 s with --full.
+    frames = np.arange(0, motion.num_frames, 2)[: 60 if args.quick else 300 if args.full else 120]
     stick_gif(args.out / "path_walk.gif", motion, frames, fps=15)
-    write_summary(args.out / "summary.md", rows, limits)
+    write_summary(args.out, rows, limits, len(motions))
     for r in rows:
         print(
             f"{r['walk']}: {r['edges']} edges ({r['transitions']} transitions), {r['seconds']:.1f} s; largest joint "

@@ -19,31 +19,40 @@ an edge from a state is a rigid motion of that table, a cumulative arc length an
 path.
 """
 
+from collections.abc import Sequence
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
-from jaxtyping import Array, Float, Int
+from jaxtyping import ArrayLike, Float, Int
 
+from ._alignment import Alignment
+from ._clips import concatenate
 from ._graph import MotionGraph
+from ._misc import HORIZONTAL, namespace, out_edges, safe_sqrt
 from ._motion import Motion
-from ._synthesis import Walk, ease_weights
+from ._synthesis import Walk, _check_walk_graph, ease_weights
 from ._transitions import TransitionDatabase
 
 
-def _floor_apply(t: Float[Array, "*b 3"], xz: Float[Array, "*b n 2"]) -> Float[Array, "*b n 2"]:
-    """The floor motion `t = (theta, x0, z0)` (rotation about +Y, then translation) applied to points `(x, z)`."""
-    c, s = jnp.cos(t[..., 0])[..., None], jnp.sin(t[..., 0])[..., None]
-    x, z = xz[..., 0], xz[..., 1]
-    return jnp.stack([c * x + s * z + t[..., 1, None], -s * x + c * z + t[..., 2, None]], axis=-1)
+def floor_points(t: Alignment, xz: Float[ArrayLike, "*b n 2"]) -> Float[ArrayLike, "*b n 2"]:
+    """Floor points `(x, z)` moved by `t` (an `Alignment` of the points' batch shape `*b`).
 
+    **Arguments:**
 
-def _floor_compose(t1: Float[Array, "*b 3"], t2: Float[Array, "*b 3"]) -> Float[Array, "*b 3"]:
-    """`t1 ∘ t2`: apply `t2` first."""
-    moved = _floor_apply(t1, t2[..., None, 1:])[..., 0, :]
-    return jnp.concatenate([(t1[..., 0] + t2[..., 0])[..., None], moved], axis=-1)
+    - `t`: the floor motion(s), one per row of points.
+    - `xz`: `(*b, n, 2)` points `(x, z)`.
+
+    **Returns:**
+
+    The moved points, `(*b, n, 2)`.
+    """
+    xp = namespace(t.theta, xz)
+    points = xp.stack([xz[..., 0], xp.zeros_like(xz[..., 0]), xz[..., 1]], axis=-1)
+    return t[..., None].apply(points)[..., HORIZONTAL]
 
 
 class EdgeTrajectories(eqx.Module):
@@ -54,22 +63,22 @@ class EdgeTrajectories(eqx.Module):
     - `points`: `(edges, frames, 2)`, the `(x, z)` root positions played by each edge (a transition's blended
         window, then the destination node's frames), zero-padded to the longest edge.
     - `count`: frames of each edge.
-    - `transform`: the floor motion `(theta, x0, z0)` each edge composes onto the walk's (its transition's
-        alignment; the identity for a continuation).
+    - `transform`: the floor motion (an `Alignment` of shape `(edges,)`) each edge composes onto the walk's
+        (its transition's alignment; the identity for a continuation).
     - `start_points`: `(nodes, frames, 2)` and `start_count`: each node's own frames (a walk's first node).
     - `arc`: the arc length each edge's root travels, from the source node's last frame on (exact in any
         walk, since an edge always follows its source node).
     """
 
-    points: Float[Array, "e l 2"]
-    count: Int[Array, " e"]
-    transform: Float[Array, "e 3"]
-    start_points: Float[Array, "v m 2"]
-    start_count: Int[Array, " v"]
-    arc: Float[Array, " e"]
+    points: Float[ArrayLike, "e l 2"]
+    count: Int[ArrayLike, " e"]
+    transform: Alignment
+    start_points: Float[ArrayLike, "v m 2"]
+    start_count: Int[ArrayLike, " v"]
+    arc: Float[ArrayLike, " e"]
 
     def __check_init__(self):
-        if self.points.shape[:1] != self.count.shape or self.transform.shape != (self.count.shape[0], 3):
+        if self.points.shape[:1] != self.count.shape or self.transform.shape != self.count.shape:
             raise ValueError("EdgeTrajectories: `points`, `count` and `transform` disagree on the edges")
 
 
@@ -113,9 +122,8 @@ def edge_trajectories(graph: MotionGraph, database: TransitionDatabase, motion: 
     frame_b = np.clip(np.where(slot[None] < count[:, None], frame_b, 0), 0, motion.num_frames - 1)
     alpha = np.asarray(ease_weights(k))
     weight = np.where(in_blend, alpha[np.minimum(slot, k - 1)][None], 0.0)
-    theta, x0, z0 = (np.asarray(getattr(database, f)) for f in ("theta", "x0", "z0"))
-    relative = np.where(transition[:, None], np.stack([theta[i, j], x0[i, j], z0[i, j]], -1), 0.0)
-    root = jnp.asarray(motion.root_translation)[:, jnp.array([0, 2])]
+    relative = jax.tree.map(lambda x: np.where(transition, np.asarray(x)[i, j], 0.0), database.alignment)
+    root = jnp.asarray(motion.root_translation)[:, jnp.array(HORIZONTAL)]
     before = root[np.maximum(graph.node_stop[graph.edge_src] - 1, 0)]
     points, transform, arc = _tabulate(
         root, before, frame_a, frame_b, weight, relative, slot[None] < count[:, None]
@@ -135,26 +143,26 @@ def edge_trajectories(graph: MotionGraph, database: TransitionDatabase, motion: 
 
 
 @jax.jit
-def _tabulate(root, before, frame_a, frame_b, weight, relative, valid):
-    relative = jnp.asarray(relative, dtype=root.dtype)
-    b = _floor_apply(relative, root[frame_b])
+def _tabulate(root, before, frame_a, frame_b, weight, relative: Alignment, valid):
+    relative = jax.tree.map(lambda x: jnp.asarray(x, dtype=root.dtype), relative)
+    b = floor_points(relative, root[frame_b])
     w = jnp.asarray(weight, dtype=root.dtype)[..., None]
     points = jnp.where(valid[..., None], w * root[frame_a] + (1 - w) * b, 0.0)
     prev = jnp.concatenate([before[:, None], points[:, :-1]], axis=1)
     sq = jnp.where(valid, jnp.sum((points - prev) ** 2, axis=-1), 0.0)
-    arc = jnp.sum(jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0), axis=1)
+    arc = jnp.sum(safe_sqrt(sq), axis=1)
     return points, relative, arc
 
 
 class _Path(eqx.Module):
-    points: Float[Array, "p 2"]
-    arc: Float[Array, " p"]
+    points: Float[ArrayLike, "p 2"]
+    arc: Float[ArrayLike, " p"]
 
     @property
     def length(self):
         return self.arc[-1]
 
-    def at(self, s: Float[Array, "*b"]) -> Float[Array, "*b 2"]:
+    def at(self, s: Float[ArrayLike, "*b"]) -> Float[ArrayLike, "*b 2"]:
         s = jnp.clip(s, 0.0, self.arc[-1])
         return jnp.stack([jnp.interp(s, self.arc, self.points[:, c]) for c in (0, 1)], axis=-1)
 
@@ -176,23 +184,23 @@ _EVERY_FRAME = int(np.iinfo(np.int32).max)
 class _State(eqx.Module):
     """A batch of partial walks: floor transform, last root point, arc length, error and frames so far."""
 
-    transform: Float[Array, "b 3"]
-    last: Float[Array, "b 2"]
-    arc: Float[Array, " b"]
-    error: Float[Array, " b"]
-    frames: Int[Array, " b"]
+    transform: Alignment
+    last: Float[ArrayLike, "b 2"]
+    arc: Float[ArrayLike, " b"]
+    error: Float[ArrayLike, " b"]
+    frames: Int[ArrayLike, " b"]
 
 
 def _score(path: _Path, points, count, state: _State, horizon) -> _State:
     """Play `points` (`count` valid rows each) from `state`; the error of the frames within the horizon."""
-    xz = _floor_apply(state.transform, points)
+    xz = floor_points(state.transform, points)
     slot = jnp.arange(points.shape[1])
     valid = slot[None] < count[:, None]
     prev = jnp.concatenate([state.last[:, None], xz[:, :-1]], axis=1)
     diff = jnp.where(valid[..., None], xz - prev, 0.0)
     sq = jnp.sum(diff**2, axis=-1)
-    # Guard the square root at a zero step (a standing root), so that gradients never see 1/0.
-    step = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
+    # Guarded at a zero step (a standing root), so that gradients never see 1/0.
+    step = safe_sqrt(sq)
     arc = state.arc[:, None] + jnp.cumsum(step, axis=1)
     counted = valid & (state.frames[:, None] + slot[None] < horizon) & (arc - step < path.length)
     error = jnp.sum(jnp.where(counted, jnp.sum((xz - path.at(arc)) ** 2, axis=-1), 0.0), axis=1)
@@ -208,20 +216,20 @@ def _score(path: _Path, points, count, state: _State, horizon) -> _State:
 
 
 @jax.jit
-def _extend(tables: EdgeTrajectories, path: _Path, state: _State, edges: Int[Array, " b"], horizon):
+def _extend(tables: EdgeTrajectories, path: _Path, state: _State, edges: Int[ArrayLike, " b"], horizon):
     """Each partial walk of `state` followed by one edge (a batch; jitted)."""
     moved = _score(path, tables.points[edges], tables.count[edges], state, horizon)
-    return eqx.tree_at(lambda s: s.transform, moved, _floor_compose(state.transform, tables.transform[edges]))
+    return eqx.tree_at(lambda s: s.transform, moved, state.transform.compose(tables.transform[edges]))
 
 
 @jax.jit
-def _start_state(tables: EdgeTrajectories, path: _Path, start, transform, horizon) -> _State:
+def _start_state(tables: EdgeTrajectories, path: _Path, start, transform: Alignment, horizon) -> _State:
     """The walk's first node played from the floor motion `transform` (a batch of one)."""
     first = tables.start_points[start][None]
-    transform = jnp.asarray(transform, dtype=first.dtype)[None]
+    transform = jax.tree.map(lambda x: jnp.asarray(x, dtype=first.dtype)[None], transform)
     zero = _State(
         transform=transform,
-        last=_floor_apply(transform, first[:, :1])[:, 0],
+        last=floor_points(transform, first[:, :1])[:, 0],
         arc=jnp.zeros(1, dtype=first.dtype),
         error=jnp.zeros(1, dtype=first.dtype),
         frames=jnp.zeros(1, dtype=jnp.int32),
@@ -232,13 +240,13 @@ def _start_state(tables: EdgeTrajectories, path: _Path, start, transform, horizo
 @jax.jit
 def walk_error(
     tables: EdgeTrajectories,
-    path: Float[Array, "p 2"],
-    start: Int[Array, ""],
-    transform: Float[Array, "3"],
-    edges: Int[Array, "b n"],
-    lengths: Int[Array, " b"],
-    horizon: int | Int[Array, ""] = _EVERY_FRAME,
-) -> tuple[Float[Array, " b"], Float[Array, " b"]]:
+    path: Float[ArrayLike, "p 2"],
+    start: Int[ArrayLike, ""] | int,
+    transform: Alignment,
+    edges: Int[ArrayLike, "b n"],
+    lengths: Int[ArrayLike, " b"],
+    horizon: int | Int[ArrayLike, ""] = _EVERY_FRAME,
+) -> tuple[Float[ArrayLike, " b"], Float[ArrayLike, " b"]]:
     """Kovar's path error of a batch of candidate walks from one start node (jitted, vmap-able).
 
     **Arguments:**
@@ -254,6 +262,7 @@ def walk_error(
     `(error, arc)`: each walk's `Σ ‖P(s_i) − r_i‖²` over its counted frames, and the arc length travelled.
     """
     arc = jnp.concatenate([jnp.zeros(1), jnp.cumsum(jnp.linalg.norm(jnp.diff(path, axis=0), axis=1))])
+    path = jnp.asarray(path)
     line = _Path(path, arc)
     state = jax.tree.map(
         lambda x: jnp.broadcast_to(x, (edges.shape[0], *x.shape[1:])),
@@ -297,11 +306,34 @@ class _Graph(eqx.Module):
     width: int
 
     def __init__(self, graph: MotionGraph):
-        order = np.argsort(graph.edge_src, kind="stable")
-        first = np.searchsorted(graph.edge_src[order], np.arange(graph.num_nodes + 1))
+        order, first = out_edges(graph.num_nodes, graph.edge_src)
         self.out = [order[first[v] : first[v + 1]] for v in range(graph.num_nodes)]
         self.dst = np.asarray(graph.edge_dst)
         self.width = max([o.size for o in self.out] + [1])
+
+
+def _flatten(state: _State) -> dict:
+    """The state's arrays by name (the transform's three fields apart), for the search's numpy rows."""
+    t = state.transform
+    return dict(
+        theta=t.theta,
+        x0=t.x0,
+        z0=t.z0,
+        last=state.last,
+        arc=state.arc,
+        error=state.error,
+        frames=state.frames,
+    )
+
+
+def _unflatten(rows: dict) -> _State:
+    return _State(
+        transform=Alignment(rows["theta"], rows["x0"], rows["z0"]),
+        last=rows["last"],
+        arc=rows["arc"],
+        error=rows["error"],
+        frames=rows["frames"],
+    )
 
 
 def _search(graph: _Graph, tables, path, node, state, horizon, max_expansions, batch) -> WalkSearch:
@@ -311,12 +343,10 @@ def _search(graph: _Graph, tables, path, node, state, horizon, max_expansions, b
     # rows still to expand, the top expanded next. The jitted scorer always sees `size` rows (one compile).
     size = batch * graph.width
     capacity = 1 + max_expansions * graph.width
-    fields = {
-        f: np.zeros((capacity, *np.shape(getattr(state, f))[1:]), getattr(state, f).dtype)
-        for f in ("transform", "last", "arc", "error", "frames")
-    }
+    flat = _flatten(state)
+    fields = {f: np.zeros((capacity, *np.shape(v)[1:]), v.dtype) for f, v in flat.items()}
     for f, rows in fields.items():
-        rows[0] = np.asarray(getattr(state, f))[0]
+        rows[0] = np.asarray(flat[f])[0]
     at, parent, via = np.zeros(capacity, np.int64), np.full(capacity, -1), np.full(capacity, -1)
     at[0], top, stack = node, 1, [0]
     best_error, best_row, expansions = np.inf, -1, 0
@@ -339,13 +369,13 @@ def _search(graph: _Graph, tables, path, node, state, horizon, max_expansions, b
         child = _extend(
             tables,
             path,
-            _State(**{f: v[rows] for f, v in fields.items()}),
+            _unflatten({f: v[rows] for f, v in fields.items()}),
             np.concatenate([edges, np.zeros(size - n, np.int64)]),
             horizon,
         )
         new = np.arange(top, top + n)
-        for f, v in fields.items():
-            v[new] = np.asarray(getattr(child, f))[:n]
+        for f, v in _flatten(child).items():
+            fields[f][new] = np.asarray(v)[:n]
         at[new], parent[new], via[new], top = graph.dst[edges], parents, edges, top + n
         error = fields["error"][new]
         complete = (fields["frames"][new] >= horizon) | (fields["arc"][new] >= length)
@@ -377,11 +407,11 @@ def _search(graph: _Graph, tables, path, node, state, horizon, max_expansions, b
 def search_walk(
     graph: MotionGraph,
     tables: EdgeTrajectories,
-    path: Float[Array, "p 2"],
+    path: Float[ArrayLike, "p 2"],
     *,
     node: int,
-    transform: Float[Array, "3"],
-    last: Float[Array, "2"],
+    transform: Alignment,
+    last: Float[ArrayLike, "2"],
     arc: float = 0.0,
     horizon: int,
     max_expansions: int = 20_000,
@@ -410,7 +440,7 @@ def search_walk(
     line = _as_path(path)
     dtype = tables.points.dtype
     state = _State(
-        transform=jnp.asarray(transform, dtype=dtype)[None],
+        transform=jax.tree.map(lambda x: jnp.asarray(x, dtype=dtype)[None], transform),
         last=jnp.asarray(last, dtype=dtype)[None],
         arc=jnp.asarray([arc], dtype=dtype),
         error=jnp.zeros(1, dtype=dtype),
@@ -438,27 +468,43 @@ class PathFollowing(eqx.Module):
 
 
 def place_on_path(
-    graph: MotionGraph, database: TransitionDatabase, motion: Motion, path: np.ndarray, start: int
-) -> np.ndarray:
-    """The floor motion `(theta, x0, z0)` that puts node `start`'s first frame on the path's first point,
-    heading along the path (the heading of its clip over the next half second, or what is left of the clip).
+    graph: MotionGraph,
+    database: TransitionDatabase,
+    motion: Motion,
+    path: Float[np.ndarray, "p 2"],
+    start: int,
+) -> Alignment:
+    """The floor motion that puts node `start`'s first frame on the path's first point, heading along the path
+    (the heading of its clip over the next half second, or what is left of the clip).
+
+    **Arguments:**
+
+    - `graph`, `database`: the motion graph and its database.
+    - `motion`: the database's clips, concatenated.
+    - `path`: `(p, 2)` floor points `(x, z)`.
+    - `start`: the walk's first node.
+
+    **Returns:**
+
+    The `Alignment` (numpy fields), a walk's `transform`.
     """
-    root = np.asarray(motion.root_translation)[:, [0, 2]]
+    path = np.asarray(path, dtype=np.float64)
+    root = np.asarray(motion.root_translation, dtype=np.float64)[:, HORIZONTAL]
     clip_end = int(database.clip_offsets[graph.node_clip[start] + 1])
     first = int(graph.node_start[start])
     ahead = min(first + max(int(motion.frame_rate // 2), 1), clip_end - 1)
     dx, dz = root[ahead] - root[first]
     px, pz = path[1] - path[0]
     # On the floor, R_y(theta) turns a direction of angle atan2(z, x) by -theta.
-    theta = np.arctan2(dz, dx) - np.arctan2(pz, px)
-    turned = np.asarray(_floor_apply(jnp.array([theta, 0.0, 0.0]), jnp.asarray(root[first][None])))[0]
-    return np.array([theta, *(path[0] - turned)])
+    theta = np.asarray(np.arctan2(dz, dx) - np.arctan2(pz, px))
+    turned = floor_points(Alignment(theta, np.zeros(()), np.zeros(())), root[first][None])[0]
+    return Alignment(theta, *(np.asarray(v) for v in path[0] - turned))
 
 
 def branch_and_bound_walk(
     graph: MotionGraph,
     database: TransitionDatabase,
-    motion: Motion,
+    motions: Sequence[Motion] | Motion,
     path: Float[np.ndarray, "p 2"],
     *,
     start: int = 0,
@@ -473,7 +519,7 @@ def branch_and_bound_walk(
     **Arguments:**
 
     - `graph`, `database`: the (pruned) motion graph and its database.
-    - `motion`: the database's clips, concatenated.
+    - `motions`: the database's clips, in its order (or them already `concatenate`d).
     - `path`: `(p, 2)` floor points `(x, z)`, metres, `p >= 2`.
     - `start`: the first node, placed by `place_on_path`.
     - `horizon`: frames of the walks each search compares; `keep`: frames kept of each best walk.
@@ -486,8 +532,10 @@ def branch_and_bound_walk(
     """
     if not isinstance(keep, int) or not 1 <= keep:
         raise ValueError(f"follow_path: `keep` must be a positive int, got {keep!r}")
-    if graph.num_nodes == 0 or not 0 <= start < graph.num_nodes:
-        raise ValueError(f"follow_path: `start` must be a node of the graph, got {start}")
+    if not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"follow_path: `horizon` must be a positive int, got {horizon!r}")
+    _check_walk_graph(graph, start)
+    motion = motions if isinstance(motions, Motion) else concatenate(motions)
     line = _as_path(path)
     path = np.asarray(line.points)
     tables = edge_trajectories(graph, database, motion)
@@ -566,7 +614,7 @@ def turning_limits(
     The `TurningLimits`.
     """
     length = np.asarray(tables.arc, dtype=np.float64)
-    theta = np.asarray(tables.transform[:, 0], dtype=np.float64)
+    theta = np.asarray(tables.transform.theta, dtype=np.float64)
     src, dst, n = np.asarray(graph.edge_src), np.asarray(graph.edge_dst), graph.num_nodes
 
     def turns(weight: np.ndarray) -> bool:

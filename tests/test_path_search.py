@@ -46,7 +46,10 @@ def small():
     w = clip.size
     # Random transitions (the pruned graph keeps 36 nodes and 51 edges), aligned as Kovar does: the floor
     # motion that carries window j's root points onto window i's.
-    probe = jaxmotion.TransitionDatabase(*(jnp.zeros((w, w)),) * 6, clip, start, frames, WINDOW)
+    zero = jnp.zeros((w, w))
+    probe = jaxmotion.TransitionDatabase(
+        zero, zero, zero, jaxmotion.Alignment(zero, zero, zero), clip, start, frames, WINDOW
+    )
     candidates = np.argwhere(np.asarray(probe.allowed()))
     i, j = candidates[np.random.default_rng(3).choice(len(candidates), 30, replace=False)].T
     windows = jnp.asarray(np.asarray(source.root_translation)[start[:, None] + np.arange(WINDOW)])
@@ -58,9 +61,7 @@ def small():
         point_cloud=jnp.asarray(fields[0]),
         linear=jnp.zeros((w, w)),
         angular=jnp.zeros((w, w)),
-        theta=jnp.asarray(fields[1]),
-        x0=jnp.asarray(fields[2]),
-        z0=jnp.asarray(fields[3]),
+        alignment=jaxmotion.Alignment(*(jnp.asarray(f) for f in fields[1:])),
         clip=jnp.asarray(clip),
         start=jnp.asarray(start),
         clip_frames=frames,
@@ -93,15 +94,13 @@ PATH = np.array([[0.0, 0.0], [1.5, 0.3], [3.0, 1.2], [4.0, 2.5]])
 
 def test_walk_error_matches_synthesize(small):
     source, db, graph, tables = small
-    transform = np.array([0.3, 0.2, -0.1])
+    transform = jaxmotion.Alignment(np.asarray(0.3), np.asarray(0.2), np.asarray(-0.1))
     walks = [jaxmotion.random_walk(graph, steps=12, seed=s, start=1) for s in range(4)]
     assert sum(int(graph.edge_transition[w.edges].sum()) for w in walks) >= 4
     edges = np.stack([w.edges for w in walks])
     lengths = np.array([12, 12, 7, 3])
     for horizon in (25, 10_000):
-        error, arc = ps.walk_error(
-            tables, jnp.asarray(PATH), 1, jnp.asarray(transform), edges, lengths, horizon
-        )
+        error, arc = ps.walk_error(tables, jnp.asarray(PATH), 1, transform, edges, lengths, horizon)
         for w, n, e, a in zip(walks, lengths, np.asarray(error), np.asarray(arc), strict=True):
             walk = jaxmotion.Walk(start=1, edges=w.edges[:n], transform=transform)
             root = np.asarray(jaxmotion.synthesize(source, db, graph, walk).motion.root_translation)[
@@ -135,9 +134,9 @@ def test_search_finds_the_brute_force_optimum(small, batch):
     transform = ps.place_on_path(graph, db, source, LONG_PATH, start)
     path = jnp.asarray(LONG_PATH)
     alone = np.zeros((1, 1), np.int64), np.zeros(1, np.int64)
-    own_error, own_arc = ps.walk_error(tables, path, start, jnp.asarray(transform), *alone)
+    own_error, own_arc = ps.walk_error(tables, path, start, transform, *alone)
     first = tables.start_points[start, : int(tables.start_count[start])]
-    last = np.asarray(ps._floor_apply(jnp.asarray(transform), first))[-1]
+    last = np.asarray(ps.floor_points(transform, first))[-1]
     found = ps.search_walk(
         graph,
         tables,
@@ -156,7 +155,7 @@ def test_search_finds_the_brute_force_optimum(small, batch):
     edges = np.array([list(w) + [0] * (width - len(w)) for w in walks])
     lengths = np.array([len(w) for w in walks])
     limit = horizon + int(tables.start_count[start])
-    error, _ = ps.walk_error(tables, path, start, jnp.asarray(transform), edges, lengths, limit)
+    error, _ = ps.walk_error(tables, path, start, transform, edges, lengths, limit)
     error = np.asarray(error) - float(own_error[0])
     assert len(walks) > 20
     best = int(np.argmin(error))
@@ -171,7 +170,7 @@ def test_turning_limits_are_the_best_simple_cycles(small):
     g = nx.MultiDiGraph()
     for e in range(graph.num_edges):
         g.add_edge(int(graph.edge_src[e]), int(graph.edge_dst[e]), key=e)
-    theta, arc = np.asarray(tables.transform[:, 0]), np.asarray(tables.arc)
+    theta, arc = np.asarray(tables.transform.theta), np.asarray(tables.arc)
     best = {1.0: 0.0, -1.0: 0.0}
     for cycle in nx.simple_cycles(nx.DiGraph(g)):
         # Between consecutive nodes, any of the parallel edges: the best one for each side.
@@ -208,7 +207,9 @@ def test_branch_and_bound_follows_an_s_curve_better_than_greedy(small):
         ]
     )
     found = ps.branch_and_bound_walk(graph, db, source, xz, start=0, horizon=30, keep=10)
-    greedy = jaxmotion.follow_path(graph, db, source, xz, start=0, horizon=3)
+    default = jaxmotion.follow_path(graph, db, source, xz, start=0)
+    assert np.array_equal(default.edges, found.walk.edges)  # follow_path's default is the branch and bound
+    greedy = jaxmotion.follow_path(graph, db, source, xz, start=0, method="greedy", horizon=3)
     ours, theirs = (
         _deviation(
             xz, np.asarray(jaxmotion.synthesize(source, db, graph, w).motion.root_translation)[:, [0, 2]]
