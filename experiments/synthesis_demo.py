@@ -8,7 +8,8 @@ is seeded (`--seed`). The paths: a quarter circle of 5 m radius then a straight 
 of 3 m radius, and a zig-zag of 3 m legs at ±35 degrees. The turns of the first two are to the walker's right
 (towards -z from +x): nine of the ten CMU walks veer that way (by 2-37 degrees), so the graph can turn right
 but hardly left; the zig-zag needs both. Branch and bound compares walks of one second (30 frames) and keeps
-their first 10 frames; greedy looks 3 edges ahead. Deviation: distance of each root position to the
+their first 10 frames; greedy looks 3 edges ahead (on the demo's path by default, on all three with
+`--full`). Deviation: distance of each root position to the
 polyline. How tightly the graph can turn: the largest mean curvature of its cycles to each side
 (`turning_limits`), beside what each path needs (its heading change over 1 m of arc).
 
@@ -171,6 +172,8 @@ def draw_paths(path, searched, limits):
         line, _, _ = methods["branch_and_bound"]
         ax.plot(line[:, 0], line[:, 1], "k--", lw=1.5, label="path")
         for method, style in (("branch_and_bound", "C0-"), ("greedy", "C1-")):
+            if method not in methods:
+                continue
             _, root, out = methods[method]
             mean, largest, _ = deviation(line, root)
             ax.plot(
@@ -265,7 +268,10 @@ def main(argv=None):
     searched = {}
     for name, path in _common.progress(paths(args.quick).items(), desc="paths", total=3):
         need_right, need_left = needed_curvature(path)
-        for method in ("branch_and_bound", "greedy"):
+        # The greedy search is the slower one (out-degree ** 3 continuations per edge): beside the branch and
+        # bound on the demo's path by default, on all three with --full.
+        methods = ("branch_and_bound", "greedy") if args.full or name == "demo" else ("branch_and_bound",)
+        for method in methods:
             start = time.perf_counter()
             if method == "greedy":
                 walk = jaxmotion.follow_path(graph, db, source, path, start=0, method="greedy", horizon=3)

@@ -458,3 +458,72 @@ def test_top_transitions_is_kovars_rule_at_a_count():
     mask = fitting.top_transitions(database, d, count=4, where=gate)
     expected = [(i, j) for _, i, j in candidates if gate[i, j]][:4]
     assert sorted(zip(*np.nonzero(mask), strict=True)) == sorted(expected)
+
+
+def brute_force_with_velocity(p, q, w, u, mu):
+    """min over floor motions of Σ w ‖p − T q‖² + mu Σ u ‖d − R d'‖², by scipy over the angle (the shift is
+    the weighted centroid difference for each angle), square-rooted. `p`, `q`: (frames, joints, 3)."""
+    import scipy.optimize
+
+    d, d2 = np.diff(p, axis=0).reshape(-1, 3), np.diff(q, axis=0).reshape(-1, 3)
+    p, q = p.reshape(-1, 3), q.reshape(-1, 3)
+
+    def energy(theta):
+        c, s = np.cos(theta), np.sin(theta)
+        turn = lambda v: np.stack([c * v[:, 0] + s * v[:, 2], v[:, 1], -s * v[:, 0] + c * v[:, 2]], axis=1)
+        qr = turn(q)
+        shift = (w @ p - w @ qr) * np.array([1.0, 0.0, 1.0])
+        return w @ np.sum((p - qr - shift) ** 2, axis=1) + mu * (u @ np.sum((d - turn(d2)) ** 2, axis=1))
+
+    grid = np.linspace(-np.pi, np.pi, 721)
+    best = grid[np.argmin([energy(t) for t in grid])]
+    found = scipy.optimize.minimize_scalar(energy, bounds=(best - 0.01, best + 0.01), method="bounded")
+    return np.sqrt(max(found.fun, 0.0))
+
+
+def test_velocity_term_matches_brute_force_and_the_dense_kernels():
+    problem, valid, _ = synthetic_problem(4, [0, 1], [0, 1], frames=24)
+    rng = np.random.default_rng(5)
+    joints = problem.positions.shape[1]
+    weights = fitting.MetricWeights(
+        joint_logits=jnp.asarray(rng.normal(size=joints) * 0.5),
+        frame_logits=jnp.asarray(rng.normal(size=WINDOW) * 0.5),
+        momentum_logits=jnp.log(jnp.array([0.5, 0.25])),
+        momentum_scale=jnp.ones(2),
+        velocity_logit=jnp.asarray(np.log(2.0)),
+        velocity_joint_logits=jnp.asarray(rng.normal(size=joints)),
+        velocity_scale=jnp.asarray(3.0),
+    )
+    ours = np.asarray(fitting.metric_distance(weights, problem))
+    positions, start = np.asarray(problem.positions), np.asarray(problem.start)
+    w = (np.asarray(weights.frame_weights)[:, None] * np.asarray(weights.joint_weights)[None, :]).reshape(-1)
+    u = np.tile(np.asarray(weights.velocity_joint_weights) / (WINDOW - 1), WINDOW - 1)
+    source, target = np.asarray(problem.source), np.asarray(problem.target)
+    momentum = 0.5 * np.asarray(problem.linear) + 0.25 * np.asarray(problem.angular)
+    for c in rng.choice(source.size, 12, replace=False):
+        a, b = (positions[start[x] : start[x] + WINDOW] for x in (source[c], target[c]))
+        reference = brute_force_with_velocity(a, b, w, u, 6.0) + momentum[c]
+        assert ours[c] == pytest.approx(reference, rel=1e-6, abs=1e-9)
+    # The dense Gram kernel: the same metric at every pair, and the tiled kernel's without velocities.
+    n = valid.shape[0]
+    database = jaxmotion.TransitionDatabase(
+        point_cloud=jnp.zeros((n, n)),
+        linear=jnp.asarray(np.where(valid, 1.0, 0.0)),
+        angular=jnp.zeros((n, n)),
+        alignment=jaxmotion.Alignment(*(jnp.zeros((n, n)),) * 3),
+        clip=jnp.zeros(n, int),
+        start=problem.start,
+        clip_frames=(positions.shape[0],),
+        window=WINDOW,
+    )
+    problem = eqx.tree_at(lambda q: (q.linear, q.angular), problem, (jnp.ones(source.size),) * 2)
+    problem = eqx.tree_at(lambda q: q.angular, problem, jnp.zeros(source.size))
+    dense = np.asarray(fitting.metric_matrix(weights, problem.positions, database))
+    np.testing.assert_allclose(dense[source, target], fitting.metric_distance(weights, problem), atol=1e-9)
+    faint = eqx.tree_at(lambda m: m.velocity_logit, weights, jnp.asarray(-800.0))  # exp underflows to 0
+    off = eqx.tree_at(lambda m: m.velocity_logit, weights, jnp.asarray(-jnp.inf))  # the tiled kernel
+    np.testing.assert_allclose(
+        fitting.metric_matrix(faint, problem.positions, database),
+        fitting.metric_matrix(off, problem.positions, database),
+        atol=1e-7,
+    )

@@ -14,15 +14,30 @@ from .._misc import safe_sqrt
 from .._transitions import TransitionDatabase
 
 
+def _off() -> Array:
+    return jnp.asarray(-np.inf, float)
+
+
+def _one() -> Array:
+    return jnp.asarray(1.0, float)
+
+
 class MetricWeights(eqx.Module):
     """The weights of a hybrid frame metric, parameterised so that any real values are admissible.
 
-    The metric is `point_cloud(joint_weights, frame_weights) + momentum_weights[0] * D_linear +
+    The metric is `point_cloud(joint_weights, frame_weights; velocity) + momentum_weights[0] * D_linear +
     momentum_weights[1] * D_angular`. Joint and window-frame weights are softmaxes of logits (positive, sum
     1: the overall scale of a metric does not matter to `soft_transition_weights`); the momentum weights
     are `exp(logit) * momentum_scale`, positive, where the fixed `momentum_scale` converts the momentum
     distances to the point cloud's units (it is not fitted). A logit of `-inf` switches a joint or a
     momentum term off.
+
+    The velocity term (Clavet's and Holden's motion matching weigh joint velocities) joins the point cloud in
+    one closed form: with `d` the joints' frame differences inside the window (`window - 1` per joint, in
+    metres per frame), the point cloud's squared distance becomes
+    `min over floor motions T of Σ w ‖p − T q‖² + velocity_weight Σ u ‖d − R_T d'‖²`, one rotation for both
+    (velocities turn with the floor motion but do not move with it). `u` is uniform over the differences and
+    `velocity_joint_weights` over the joints; `velocity_weight = exp(velocity_logit) * velocity_scale`.
 
     **Fields:**
 
@@ -30,18 +45,45 @@ class MetricWeights(eqx.Module):
     - `frame_logits`: `(window,)`.
     - `momentum_logits`: `(2,)`, linear then angular.
     - `momentum_scale`: `(2,)` positive, not fitted.
+    - `velocity_logit`: scalar (default `-inf`: no velocity term).
+    - `velocity_joint_logits`: `(joints,)`, or `None` (default) for the point cloud's joint weights.
+    - `velocity_scale`: scalar positive, not fitted (s² per frame², converts the velocities' squared
+        distances to the point cloud's units).
     """
 
     joint_logits: Float[Array, " joints"]
     frame_logits: Float[Array, " window"]
     momentum_logits: Float[Array, "2"]
     momentum_scale: Float[Array, "2"]
+    velocity_logit: Float[Array, ""] = eqx.field(default_factory=_off)
+    velocity_joint_logits: Float[Array, " joints"] | None = None
+    velocity_scale: Float[Array, ""] = eqx.field(default_factory=_one)
 
     def __check_init__(self):
         if self.joint_logits.ndim != 1 or self.frame_logits.ndim != 1:
             raise ValueError("joint_logits and frame_logits must be vectors")
         if self.momentum_logits.shape != (2,) or self.momentum_scale.shape != (2,):
             raise ValueError("momentum_logits and momentum_scale must have shape (2,)")
+        if self.velocity_logit.shape != () or self.velocity_scale.shape != ():
+            raise ValueError("velocity_logit and velocity_scale must be scalars")
+        if (
+            self.velocity_joint_logits is not None
+            and self.velocity_joint_logits.shape != self.joint_logits.shape
+        ):
+            raise ValueError(
+                f"velocity_joint_logits must have the shape {self.joint_logits.shape} of joint_logits, got "
+                f"{self.velocity_joint_logits.shape}"
+            )
+
+    @property
+    def velocity_joint_weights(self) -> Float[Array, " joints"]:
+        if self.velocity_joint_logits is None:
+            return self.joint_weights
+        return jax.nn.softmax(self.velocity_joint_logits)
+
+    @property
+    def velocity_weight(self) -> Float[Array, ""]:
+        return jnp.exp(self.velocity_logit) * jax.lax.stop_gradient(self.velocity_scale)
 
     @property
     def joint_weights(self) -> Float[Array, " joints"]:
@@ -63,6 +105,8 @@ def uniform_weights(
     momentum_scale: Float[Array, "2"] | None = None,
     momentum: float | None = None,
     active: Bool[Array, " joints"] | None = None,
+    velocity: float | None = None,
+    velocity_scale: float | Float[Array, ""] = 1.0,
 ) -> MetricWeights:
     """Kovar's metric: equal weights on every (active) joint and window frame.
 
@@ -72,6 +116,9 @@ def uniform_weights(
     - `momentum_scale`: see `MetricWeights` (default ones).
     - `momentum`: weight of each momentum term relative to `momentum_scale`; `None` switches them off.
     - `active`: joints that take part (default all); the others get weight 0.
+    - `velocity`: weight of the velocity term relative to `velocity_scale` (its joints then get their own
+        logits, equal to the point cloud's); `None` switches it off.
+    - `velocity_scale`: see `MetricWeights`.
 
     **Returns:**
 
@@ -85,6 +132,9 @@ def uniform_weights(
         frame_logits=jnp.zeros(window, float),
         momentum_logits=jnp.full(2, level, float),
         momentum_scale=jnp.ones(2, float) if momentum_scale is None else jnp.asarray(momentum_scale, float),
+        velocity_logit=jnp.asarray(-np.inf if velocity is None else np.log(velocity), float),
+        velocity_joint_logits=None if velocity is None else jnp.asarray(joint_logits, float),
+        velocity_scale=jnp.asarray(velocity_scale, float),
     )
 
 
@@ -178,6 +228,7 @@ class _PairMoments(NamedTuple):
 
     floor: Float[Array, "windows points 2"]  # each window's (x, z), centred on the window's own mean
     products: Float[Array, "n 3 points"]  # per pair: x x' + z z', x z' - z x', |p|²_xz + |q|²_xz + (y - y')²
+    velocity: Float[Array, "n 3 vpoints"]  # the same products of the frame differences (no centring)
 
 
 def _pair_moments(problem: "FittingProblem") -> _PairMoments:
@@ -187,13 +238,21 @@ def _pair_moments(problem: "FittingProblem") -> _PairMoments:
     # that subtracting the weighted centroids later loses no precision.
     centre = jnp.mean(points, axis=1, keepdims=True) * jnp.array([1.0, 0.0, 1.0])[None, None, :]
     points = points - centre
-    p, q = points[problem.source], points[problem.target]
-    x, y, z = p[..., 0], p[..., 1], p[..., 2]
-    x2, y2, z2 = q[..., 0], q[..., 1], q[..., 2]
-    products = jnp.stack(
-        [x * x2 + z * z2, x * z2 - z * x2, x**2 + z**2 + x2**2 + z2**2 + (y - y2) ** 2], axis=1
+    steps = problem.positions[frames[:, 1:]] - problem.positions[frames[:, :-1]]
+    steps = steps.reshape(frames.shape[0], -1, 3)
+
+    def products(p, q):
+        x, y, z = p[..., 0], p[..., 1], p[..., 2]
+        x2, y2, z2 = q[..., 0], q[..., 1], q[..., 2]
+        return jnp.stack(
+            [x * x2 + z * z2, x * z2 - z * x2, x**2 + z**2 + x2**2 + z2**2 + (y - y2) ** 2], axis=1
+        )
+
+    return _PairMoments(
+        floor=points[..., ::2],
+        products=products(points[problem.source], points[problem.target]),
+        velocity=products(steps[problem.source], steps[problem.target]),
     )
-    return _PairMoments(floor=points[..., ::2], products=products)
 
 
 def _point_cloud(
@@ -205,15 +264,19 @@ def _point_cloud(
     window's frames and joints, and each window centred on its weighted floor centroid, the best rotation
     about the vertical leaves `sum w (|p|² + |q|²)_xz + sum w (y_p - y_q)² - 2 sqrt(a² + b²)`, where
     `b = sum w (x_p x_q + z_p z_q)` and `a = sum w (x_p z_q - z_p x_q)`. Every sum is linear in `w`, so the
-    per-point products are computed once per fit and each step is a few matrix-vector products.
+    per-point products are computed once per fit and each step is a few matrix-vector products. The
+    velocity term (see `MetricWeights`) adds its own sums, uncentred, to `a`, `b` and the spread.
     """
     w = (weights.frame_weights[:, None] * weights.joint_weights[None, :]).reshape(-1)
     sums = moments.products @ w  # (n, 3)
     centroid = jnp.einsum("wpc,p->wc", moments.floor, w)
     ci, cj = centroid[problem.source], centroid[problem.target]
-    b = sums[:, 0] - jnp.sum(ci * cj, axis=-1)
-    a = sums[:, 1] - (ci[:, 0] * cj[:, 1] - ci[:, 1] * cj[:, 0])
-    spread = sums[:, 2] - jnp.sum(ci**2 + cj**2, axis=-1)
+    steps = problem.window - 1
+    u = jnp.broadcast_to(weights.velocity_joint_weights / max(steps, 1), (steps, w.size // problem.window))
+    velocity = weights.velocity_weight * (moments.velocity @ u.reshape(-1))  # (n, 3); zero when switched off
+    b = sums[:, 0] - jnp.sum(ci * cj, axis=-1) + velocity[:, 0]
+    a = sums[:, 1] - (ci[:, 0] * cj[:, 1] - ci[:, 1] * cj[:, 0]) + velocity[:, 1]
+    spread = sums[:, 2] - jnp.sum(ci**2 + cj**2, axis=-1) + velocity[:, 2]
     return safe_sqrt(spread - 2 * safe_sqrt(a**2 + b**2))
 
 
@@ -267,9 +330,64 @@ def metric_matrix(
         raise ValueError(
             f"positions have {positions.shape[0]} frames, the database {sum(database.clip_frames)}"
         )
-    return _metric_matrix(
-        weights, positions, database.start, database.linear, database.angular, database.window
-    )
+    level = weights.velocity_logit
+    if isinstance(level, jax.core.Tracer) or np.isfinite(np.asarray(level)):
+        kernel = _gram_metric_matrix
+    else:
+        kernel = _metric_matrix
+    return kernel(weights, positions, database.start, database.linear, database.angular, database.window)
+
+
+def _window_sum(gram: Float[Array, "t t"], start: Int[Array, " w"], weights: Float[Array, " k"]):
+    """`S[i, j] = Σ_f weights[f] gram[start_i + f, start_j + f]`: frame-pair sums turned into window-pair sums."""
+
+    def add(total, f):
+        frames = start + f
+        return total + weights[f] * gram[frames][:, frames], None
+
+    zero = jnp.zeros((start.shape[0],) * 2, gram.dtype)
+    return jax.lax.scan(add, zero, jnp.arange(weights.shape[0]))[0]
+
+
+@functools.partial(jax.jit, static_argnames=("window",))
+def _gram_metric_matrix(weights, positions, start, linear, angular, window):
+    """The metric between all windows, velocity term included, from frame-by-frame Gram matrices.
+
+    With window weights `w[f, j] = frame_weights[f] joint_weights[j]`, every sum of the closed form is
+    `Σ_f frame_weights[f] G[s_i + f, s_j + f]` for a frame-pair Gram matrix `G` over the joints (one matrix
+    product per term, `T² J`), then `window` shifted gathers (`N² k`): O(N² (J + k)), as the tiled kernel.
+    """
+    # Floor coordinates relative to the mean keep the products (and so the cancellations) small.
+    p = positions - (jnp.mean(positions, axis=(0, 1)) * jnp.array([1.0, 0.0, 1.0]))[None, None, :]
+
+    def moments(p, joint_weights, frame_weights, centred):
+        x, y, z = p[..., 0], p[..., 1], p[..., 2]
+        wx, wy, wz = (joint_weights[None, :] * c for c in (x, y, z))
+        b = _window_sum(wx @ x.T + wz @ z.T, start, frame_weights)
+        a = _window_sum(wx @ z.T - wz @ x.T, start, frame_weights)
+        cross = _window_sum(wy @ y.T, start, frame_weights)
+        own = jnp.sum(wx * x + wy * y + wz * z, axis=1)
+        frames = start[:, None] + jnp.arange(frame_weights.shape[0])[None, :]
+        own = own[frames] @ frame_weights
+        spread = own[:, None] + own[None, :] - 2 * cross
+        if centred:
+            cx, cz = (jnp.sum(c, axis=1)[frames] @ frame_weights for c in (wx, wz))
+            b = b - (cx[:, None] * cx[None, :] + cz[:, None] * cz[None, :])
+            a = a - (cx[:, None] * cz[None, :] - cz[:, None] * cx[None, :])
+            spread = spread - (cx**2 + cz**2)[:, None] - (cx**2 + cz**2)[None, :]
+        return a, b, spread
+
+    a, b, spread = moments(p, weights.joint_weights, weights.frame_weights, True)
+    if window > 1:
+        steps = jnp.concatenate([p[1:] - p[:-1], jnp.zeros_like(p[:1])])
+        uniform = jnp.full(window - 1, 1.0 / (window - 1), p.dtype)
+        va, vb, vs = moments(steps, weights.velocity_joint_weights, uniform, False)
+        mu = weights.velocity_weight
+        a, b, spread = a + mu * va, b + mu * vb, spread + mu * vs
+    momentum = weights.momentum_weights
+    linear, angular = (jnp.where(jnp.isfinite(x), x, 0.0) for x in (linear, angular))
+    distance = safe_sqrt(spread - 2 * safe_sqrt(a**2 + b**2))
+    return distance + momentum[0] * linear + momentum[1] * angular
 
 
 @functools.partial(jax.jit, static_argnames=("window",))
