@@ -17,7 +17,9 @@ weights. The report's hybrid is the uniform point cloud with the report's moment
 
 Two tests: CMU walks against held-out CMU walks (all 31 joints), and CMU against the Bandai walks, on the 19
 joints both skeletons share (mapped by anatomy, `CMU_TO_BANDAI`), refitted on CMU with only those joints.
-`--quick` fits on 2 CMU clips, tests on 1, with tied weights only, and skips the Bandai test.
+Sizes: `--quick` fits on 2 CMU clips, tests on 1, and skips the Bandai test; the default fits on 6 CMU clips
+(tied weights, with and without velocities, 150 Adam steps), tests on the other 4 and on 8 Bandai walks;
+`--full` adds the free (untied) variants, 200 steps, more candidates per window and all 16 Bandai walks.
 """
 
 import time
@@ -63,6 +65,9 @@ HYBRID_LINEAR, HYBRID_ANGULAR = 10.0, 1.5
 # Held-out transitions per window of the test clips at which metrics are compared.
 COUNTS = (1 / 16, 1 / 8, 1 / 4)
 TERMS = ("skate", "acceleration", "linear", "angular")
+# The velocity term's units: frame differences (m per frame) times the window's frames, so that it compares
+# how far each joint moves over a window with where it is; its fitted level starts at one.
+VELOCITY_SCALE, VELOCITY_START = float(WINDOW**2), 1.0
 
 
 class Library(eqx.Module):
@@ -107,23 +112,23 @@ def bootstrap_change(cost, base, rng, samples=2000):
 
 
 def evaluate(lib, test, distances, scales, rng):
-    """Mean held-out cost of each metric's nearest transitions, the same number for all, at each of `COUNTS`."""
+    """Mean held-out cost of each metric's nearest transitions, the same number for all, at each of `COUNTS`.
+
+    Ungated metrics are all compared at each count. A gated one (the report's hybrid) may have fewer
+    candidates than a count: it is then compared at its own count, against uniform weights at that count, in
+    rows of their own, and the others keep theirs.
+    """
     block = test[:, None] & test[None, :]
     masks = {}
     for target in sorted({max(int(round(f * test.sum())), 4) for f in COUNTS}):
-
-        def select(count):
-            return {
-                name: fitting.top_transitions(lib.database, d, count=count, where=block & gate)
-                for name, (d, gate) in distances.items()
-            }
-
-        chosen = select(target)
-        # A metric with fewer candidates than `target` (a gated one) sets the count for all.
-        fewest = min(int(m.sum()) for m in chosen.values())
-        if fewest < target:
-            chosen = select(fewest)
-        masks.update({(name, target): m for name, m in chosen.items()})
+        for name, (d, gate) in distances.items():
+            mask = fitting.top_transitions(lib.database, d, count=target, where=block & gate)
+            masks[name, target] = mask
+            if int(mask.sum()) < target:
+                uniform, everywhere = distances["uniform"]
+                masks[f"uniform (at {name}'s count)", target] = fitting.top_transitions(
+                    lib.database, uniform, count=int(mask.sum()), where=block & everywhere
+                )
     pairs = np.concatenate([np.argwhere(m) for m in masks.values()])
     costs, valid = fitting.candidate_costs(
         lib.motion, lib.database, pairs=(pairs[:, 0], pairs[:, 1]), feet=lib.feet, body=lib.body
@@ -146,7 +151,14 @@ def evaluate(lib, test, distances, scales, rng):
             )
         )
     for r in rows:
-        base = next(b for b in rows if b["metric"] == "uniform" and b["target"] == r["target"])
+        # The baseline: uniform weights at the same count and the same number of transitions.
+        base = next(
+            b
+            for b in rows
+            if b["metric"].startswith("uniform")
+            and b["target"] == r["target"]
+            and b["transitions"] == r["transitions"]
+        )
         r["change_vs_uniform"] = r["cost"] / base["cost"] - 1
         r["change_low"], r["change_high"] = bootstrap_change(r["_costs"], base["_costs"], rng)
     for r in rows:
@@ -165,9 +177,12 @@ def main(argv=None):
     order = rng.permutation(len(cmu))
     if args.quick:
         # The smoke run: the CMU test only (a second skeleton costs its own compilations).
-        n_train, n_test, n_bandai, per_row, steps, variants = 2, 1, 0, 6, 60, ("tied",)
+        n_train, n_test, n_bandai, per_row, steps, variants = 2, 1, 0, 6, 60, ("tied", "tied + velocity")
+    elif args.full:
+        n_train, n_test, n_bandai, per_row, steps = 6, 4, 16, 10, 200
+        variants = ("tied", "free", "tied + velocity", "free + velocity")
     else:
-        n_train, n_test, n_bandai, per_row, steps, variants = 6, 4, 16, 10, 200, ("tied", "free")
+        n_train, n_test, n_bandai, per_row, steps, variants = 6, 4, 8, 8, 150, ("tied", "tied + velocity")
     train_clips, test_clips = np.arange(n_train), np.arange(n_train, n_train + n_test)
     cmu_paths = [cmu[i] for i in order[: n_train + n_test]]
     bandai_paths = [bandai[i] for i in np.sort(rng.permutation(len(bandai))[:n_bandai])]
@@ -229,11 +244,18 @@ def main(argv=None):
     # The common-joint metric is the all-joint one with the others switched off: one problem, one compilation.
     for label in labels:
         active = None if label == "all" else jnp.asarray(np.isin(joints_all, joints_common))
-        start = fitting.uniform_weights(
-            len(names), WINDOW, momentum=0.1, momentum_scale=momentum_scale, active=active
-        )
         for variant in variants:
             advance()
+            velocity = "velocity" in variant
+            start = fitting.uniform_weights(
+                len(names),
+                WINDOW,
+                momentum=0.1,
+                momentum_scale=momentum_scale,
+                active=active,
+                velocity=VELOCITY_START if velocity else None,
+                velocity_scale=VELOCITY_SCALE,
+            )
             result = fitting.fit_metric_weights(
                 problem,
                 start,
@@ -242,7 +264,8 @@ def main(argv=None):
                 learning_rate=0.05,
                 temperature=0.05,
                 density=0.25,
-                joint_groups=groups if variant == "tied" else None,
+                joint_groups=groups if variant.startswith("tied") else None,
+                fit=("joints", "frames", "momentum", *(("velocity",) if velocity else ())),
             )
             fits[label, variant], curves[label, variant] = result.weights, np.asarray(result.loss)
 
@@ -262,6 +285,10 @@ def main(argv=None):
         for variant in variants:
             fit = fits[label, variant]
             fitted = eqx.tree_at(lambda m, f=fit: m.joint_logits, fit, fit.joint_logits[own])
+            if fit.velocity_joint_logits is not None:
+                fitted = eqx.tree_at(
+                    lambda m: m.velocity_joint_logits, fitted, fit.velocity_joint_logits[own]
+                )
             distances[f"fitted ({variant})"] = (
                 np.asarray(fitting.metric_matrix(fitted, positions, lib.database)),
                 everywhere,
@@ -293,6 +320,10 @@ def main(argv=None):
                     ),
                     frames=np.asarray(wt.frame_weights).tolist(),
                     momentum=np.asarray(wt.momentum_weights).tolist(),
+                    velocity=float(wt.velocity_weight),
+                    velocity_joints=dict(
+                        zip(names, np.asarray(wt.velocity_joint_weights).tolist(), strict=True)
+                    ),
                     loss=curves[label, variant].tolist(),
                 )
                 for (label, variant), wt in fits.items()
@@ -313,21 +344,34 @@ def main(argv=None):
         "change_low",
         "change_high",
     )
+    verdicts = target_verdicts(table, [t[0] for t in tests], [f"fitted ({v})" for v in variants])
+    size = "--quick" if args.quick else "--full" if args.full else "default"
     _common.write_summary(
         args.out,
         "Weight fitting: the frame metric's weights learned by gradient, tested on held-out walks",
         [
             f"Joint, window-frame and momentum weights of the frame metric fitted by Adam on {n_train} CMU "
             "walks (expected transition cost of a soft selection: foot skate, excess joint acceleration, "
-            "excess momentum rates), then compared on held-out walks at exactly equal numbers of "
-            "transitions with uniform weights and with the report's hybrid (uniform point cloud gated by "
-            "its momentum thresholds). `change_vs_uniform` is the relative change of the mean held-out cost "
-            "(negative is better), with a bootstrap 95 % interval.",
+            "excess momentum rates), then compared on held-out walks (never seen in training: "
+            f"{n_test} CMU walks, {n_bandai} Bandai walks) at exactly equal numbers of transitions with "
+            "uniform weights and with the report's hybrid (uniform point cloud gated by its momentum "
+            "thresholds). `+ velocity` adds the joints' velocities (frame differences inside the window) to "
+            "the point cloud's closed form, with fitted joint weights and level. `change_vs_uniform` is the "
+            "relative change of the mean held-out cost (negative is better) against uniform weights at the "
+            "same number of transitions, with a bootstrap 95 % interval. Where the gated hybrid has fewer "
+            "candidates than a count, it is compared at its own count against uniform weights at that count "
+            f"(rows `uniform (at ...'s count)`), and the other metrics keep theirs. Size: {size}.",
             "![weights and loss](weights_and_loss.png)",
             _common.markdown_table([{k: r[k] for k in columns} for r in table]),
-            "The report proposes the hybrid as giving better transitions than the point cloud but measures "
-            "no transition cost; this table is where that claim is tested. The interval shows whether a "
-            "change is more than the sampling noise of the held-out transitions. Tables: "
+            "Target (issue 20): at least −20 % against uniform weights on both held-out sets at every count, "
+            "with the 95 % interval below zero. Per fitted metric and held-out set (worst count):",
+            _common.markdown_table(verdicts),
+            "Claims beside ours: the report proposes the hybrid as giving better transitions than the point "
+            "cloud but measures no transition cost; this table is where that claim is tested. Motion matching "
+            "(Clavet; Holden et al.) weighs joint velocities as features, with hand-tuned weights and no "
+            "held-out transition cost; here their velocity feature is fitted and tested on held-out walks. "
+            "The blend length and low-rank per-joint-per-frame weights were not fitted (a blend length "
+            "changes every candidate's cost, so it needs the candidates recosted per length). Tables: "
             "[held_out_costs.csv](held_out_costs.csv), [weights.json](weights.json).",
         ],
     )
@@ -339,6 +383,30 @@ def main(argv=None):
             f"{100 * r['change_high']:+.1f}])"
         )
     return table
+
+
+def target_verdicts(table, tests, metrics, target=-0.20):
+    """Per held-out set and fitted metric: the worst change and upper interval end over the counts."""
+    out = []
+    for test in tests:
+        for metric in metrics:
+            rows = [r for r in table if r["test"] == test and r["metric"] == metric]
+            if not rows:
+                continue
+            worst = max(r["change_vs_uniform"] for r in rows)
+            high = max(r["change_high"] for r in rows)
+            out.append(
+                dict(
+                    test=test,
+                    metric=metric,
+                    counts=len(rows),
+                    worst_change=worst,
+                    best_change=min(r["change_vs_uniform"] for r in rows),
+                    worst_interval_high=high,
+                    target_met="yes" if worst <= target and high < 0 else "no",
+                )
+            )
+    return out
 
 
 def plot(args, lib, fits, curves, variants):

@@ -32,17 +32,25 @@ class WeightFit(eqx.Module):
 
 # Adam's moment decay rates (optax's defaults, Kingma & Ba's).
 ADAM_BETAS = (0.9, 0.999)
-_GROUPS = {"joints": "joint_logits", "frames": "frame_logits", "momentum": "momentum_logits"}
+_GROUPS = {
+    "joints": ("joint_logits",),
+    "frames": ("frame_logits",),
+    "momentum": ("momentum_logits",),
+    "velocity": ("velocity_logit", "velocity_joint_logits"),
+}
+_JOINT_SHAPED = ("joint_logits", "velocity_joint_logits")
 
 
 @functools.partial(jax.jit, static_argnames=("temperature", "density", "steps", "learning_rate", "fit"))
 def _fit(initial, problem, tie, key, noise, *, temperature, density, steps, learning_rate, fit):
-    keys = jax.random.split(key, len(_GROUPS))
-    for k, (group, field) in zip(keys, _GROUPS.items(), strict=True):
-        if group in fit:
+    fields = [(group, f) for group, names in _GROUPS.items() for f in names]
+    present = {f for _, f in fields if getattr(initial, f) is not None}
+    keys = jax.random.split(key, len(fields))
+    for k, (group, field) in zip(keys, fields, strict=True):
+        if group in fit and field in present:
             logits = getattr(initial, field)
             step = noise * jax.random.normal(k, logits.shape, logits.dtype)
-            perturbed = logits + (tie @ step if field == "joint_logits" else step)
+            perturbed = logits + (tie @ step if field in _JOINT_SHAPED else step)
             initial = eqx.tree_at(
                 lambda w, f=field: getattr(w, f), initial, jnp.where(jnp.isfinite(logits), perturbed, logits)
             )
@@ -54,7 +62,8 @@ def _fit(initial, problem, tie, key, noise, *, temperature, density, steps, lear
 
     value_and_grad = jax.value_and_grad(loss)
     optimiser = optax.adam(learning_rate, b1=ADAM_BETAS[0], b2=ADAM_BETAS[1])
-    frozen = {field for group, field in _GROUPS.items() if group not in fit} | {"momentum_scale"}
+    frozen = {f for group, f in fields if group not in fit} | {"momentum_scale", "velocity_scale"}
+    frozen &= present | {"momentum_scale", "velocity_scale"}
 
     def mask(tree):
         return eqx.tree_at(
@@ -67,7 +76,11 @@ def _fit(initial, problem, tie, key, noise, *, temperature, density, steps, lear
         params, opt_state = state
         value, grad = value_and_grad(params, problem)
         # Tied joints get the mean gradient of their group, so that their logits stay equal.
-        grad = mask(eqx.tree_at(lambda w: w.joint_logits, grad, tie @ grad.joint_logits))
+        tied = [f for f in _JOINT_SHAPED if f in present]
+        grad = eqx.tree_at(
+            lambda w: [getattr(w, f) for f in tied], grad, [tie @ getattr(grad, f) for f in tied]
+        )
+        grad = mask(grad)
         # A zero gradient (frozen or switched-off entry) gives a zero Adam step, so -inf logits stay -inf.
         updates, opt_state = optimiser.update(grad, opt_state, params)
         return (optax.apply_updates(params, updates), opt_state), value
@@ -107,7 +120,8 @@ def fit_metric_weights(
     - `steps`, `learning_rate`: of Adam (`optax.adam`, bias-corrected, `ADAM_BETAS`).
     - `temperature`, `density`: of `soft_transition_weights`.
     - `noise`: standard deviation of the starting perturbation of the logits.
-    - `fit`: which groups to fit, among `"joints"`, `"frames"`, `"momentum"`; the others stay at `initial`.
+    - `fit`: which groups to fit, among `"joints"`, `"frames"`, `"momentum"`, `"velocity"` (its level and,
+        where `initial` has them, its joint logits, tied as the point cloud's); the others stay at `initial`.
     - `joint_groups`: a group label per joint (default: every joint its own group). The initial logits of a
         group must be equal (all `-inf` for switched-off joints).
 
