@@ -527,3 +527,40 @@ def test_velocity_term_matches_brute_force_and_the_dense_kernels():
         fitting.metric_matrix(off, problem.positions, database),
         atol=1e-7,
     )
+
+
+def test_velocity_gradient_matches_finite_differences_and_the_fit_lowers_the_loss():
+    problem = small_problem()
+    rng = np.random.default_rng(8)
+    weights = fitting.uniform_weights(6, WINDOW, momentum=0.3, velocity=0.5, velocity_scale=4.0)
+    weights = eqx.tree_at(
+        lambda w: (w.joint_logits, w.velocity_joint_logits),
+        weights,
+        (jnp.asarray(rng.normal(size=6) * 0.3), jnp.asarray(rng.normal(size=6) * 0.3)),
+    )
+    loss = jax.jit(lambda w: fitting.expected_transition_cost(w, problem, temperature=0.1, density=0.4))
+    grad = jax.jit(jax.grad(loss))(weights)
+    assert float(grad.velocity_scale) == 0  # fixed, not fitted
+    eps = 1e-5
+    for field in ("velocity_logit", "velocity_joint_logits"):
+        x = np.atleast_1d(np.asarray(getattr(weights, field)))
+        numeric = []
+        for k in range(x.size):
+            e = np.zeros_like(x)
+            e[k] = eps
+            shape = np.shape(getattr(weights, field))
+            up, down = (
+                eqx.tree_at(
+                    lambda w, f=field: getattr(w, f), weights, jnp.asarray((x + sign * e).reshape(shape))
+                )
+                for sign in (1, -1)
+            )
+            numeric.append((float(loss(up)) - float(loss(down))) / (2 * eps))
+        np.testing.assert_allclose(np.atleast_1d(getattr(grad, field)), numeric, rtol=1e-5, atol=1e-9)
+    assert np.any(np.abs(np.asarray(grad.velocity_joint_logits)) > 1e-6)
+    fit = fitting.fit_metric_weights(
+        problem, weights, key=jax.random.key(0), steps=40, fit=("joints", "velocity"), noise=0.0
+    )
+    assert float(fit.final_loss) < float(fit.loss[0])
+    moved = np.asarray(fit.weights.velocity_joint_logits) - np.asarray(weights.velocity_joint_logits)
+    assert np.any(np.abs(moved) > 1e-3) and np.all(fit.weights.frame_logits == weights.frame_logits)
