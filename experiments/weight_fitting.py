@@ -17,9 +17,11 @@ weights. The report's hybrid is the uniform point cloud with the report's moment
 
 Two tests: CMU walks against held-out CMU walks (all 31 joints), and CMU against the Bandai walks, on the 19
 joints both skeletons share (mapped by anatomy, `CMU_TO_BANDAI`), refitted on CMU with only those joints.
+The fit's loss is the mean expected cost at the three densities the held-out comparison uses (`COUNTS`).
 Sizes: `--quick` fits on 2 CMU clips, tests on 1, and skips the Bandai test; the default fits on 6 CMU clips
-(tied weights, with and without velocities, 150 Adam steps), tests on the other 4 and on 8 Bandai walks;
-`--full` adds the free (untied) variants, 200 steps, more candidates per window and all 16 Bandai walks.
+(tied weights with velocities, 120 Adam steps), tests on the other 4 and on 8 Bandai walks; `--full` adds
+the tied weights without velocities and the free (untied) variants, 200 steps, more candidates per window
+and all 16 Bandai walks.
 """
 
 import time
@@ -182,7 +184,7 @@ def main(argv=None):
         n_train, n_test, n_bandai, per_row, steps = 6, 4, 16, 10, 200
         variants = ("tied", "free", "tied + velocity", "free + velocity")
     else:
-        n_train, n_test, n_bandai, per_row, steps, variants = 6, 4, 8, 8, 150, ("tied", "tied + velocity")
+        n_train, n_test, n_bandai, per_row, steps, variants = 6, 4, 8, 6, 120, ("tied + velocity",)
     train_clips, test_clips = np.arange(n_train), np.arange(n_train, n_train + n_test)
     cmu_paths = [cmu[i] for i in order[: n_train + n_test]]
     bandai_paths = [bandai[i] for i in np.sort(rng.permutation(len(bandai))[:n_bandai])]
@@ -263,7 +265,7 @@ def main(argv=None):
                 steps=steps,
                 learning_rate=0.05,
                 temperature=0.05,
-                density=0.25,
+                density=COUNTS,
                 joint_groups=groups if variant.startswith("tied") else None,
                 fit=("joints", "frames", "momentum", *(("velocity",) if velocity else ())),
             )

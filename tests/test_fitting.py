@@ -564,3 +564,12 @@ def test_velocity_gradient_matches_finite_differences_and_the_fit_lowers_the_los
     assert float(fit.final_loss) < float(fit.loss[0])
     moved = np.asarray(fit.weights.velocity_joint_logits) - np.asarray(weights.velocity_joint_logits)
     assert np.any(np.abs(moved) > 1e-3) and np.all(fit.weights.frame_logits == weights.frame_logits)
+
+
+def test_several_densities_average_their_losses():
+    problem = small_problem()
+    weights = fitting.uniform_weights(6, WINDOW, momentum=0.3)
+    cost = lambda d: float(fitting.expected_transition_cost(weights, problem, temperature=0.1, density=d))
+    single = [cost(d) for d in (0.1, 0.4)]
+    assert single[0] != pytest.approx(single[1], rel=1e-3)  # the densities select differently
+    assert cost((0.1, 0.4)) == pytest.approx(np.mean(single), rel=1e-12)

@@ -97,7 +97,7 @@ def fit_metric_weights(
     steps: int = 200,
     learning_rate: float = 0.05,
     temperature: float = 0.05,
-    density: float = 0.25,
+    density: float | tuple[float, ...] = 0.25,
     noise: float = 0.1,
     fit: tuple[str, ...] = ("joints", "frames", "momentum"),
     joint_groups: Int[np.ndarray, " joints"] | None = None,
@@ -118,7 +118,7 @@ def fit_metric_weights(
     - `initial`: the starting weights (`uniform_weights`, say).
     - `key`: a JAX PRNG key for the starting perturbation.
     - `steps`, `learning_rate`: of Adam (`optax.adam`, bias-corrected, `ADAM_BETAS`).
-    - `temperature`, `density`: of `soft_transition_weights`.
+    - `temperature`, `density`: of `soft_transition_weights` (several densities: the mean of their losses).
     - `noise`: standard deviation of the starting perturbation of the logits.
     - `fit`: which groups to fit, among `"joints"`, `"frames"`, `"momentum"`, `"velocity"` (its level and,
         where `initial` has them, its joint logits, tied as the point cloud's); the others stay at `initial`.

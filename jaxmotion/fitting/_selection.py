@@ -58,7 +58,11 @@ def soft_transition_weights(
 
 
 def expected_transition_cost(
-    weights: "MetricWeights", problem: FittingProblem, *, temperature: float, density: float
+    weights: "MetricWeights",
+    problem: FittingProblem,
+    *,
+    temperature: float,
+    density: float | tuple[float, ...],
 ) -> Float[Array, ""]:
     """The fitting loss: the expected cost of the transitions the metric selects softly.
 
@@ -69,7 +73,8 @@ def expected_transition_cost(
 
     - `weights`: the metric.
     - `problem`: the data and costs.
-    - `temperature`, `density`: of `soft_transition_weights`.
+    - `temperature`, `density`: of `soft_transition_weights`; several densities give the mean of their
+        expected costs (a metric judged at several graph sizes at once).
 
     **Returns:**
 
@@ -83,5 +88,11 @@ def _expected_cost(weights, moments, problem, temperature, density):
     at = (problem.source, problem.target)
     distance = jnp.zeros((w, w)).at[at].set(_metric_distance(weights, moments, problem))
     valid = jnp.zeros((w, w), bool).at[at].set(True)
-    selection = soft_transition_weights(distance, temperature=temperature, density=density, valid=valid)
-    return jnp.sum(selection[at] * problem.cost)
+    densities = density if isinstance(density, tuple) else (density,)
+    if not densities:
+        raise ValueError("density: give at least one")
+    total = 0.0
+    for d in densities:
+        selection = soft_transition_weights(distance, temperature=temperature, density=d, valid=valid)
+        total = total + jnp.sum(selection[at] * problem.cost)
+    return total / len(densities)
