@@ -70,6 +70,9 @@ TERMS = ("skate", "acceleration", "linear", "angular")
 # The velocity term's units: frame differences (m per frame) times the window's frames, so that it compares
 # how far each joint moves over a window with where it is; its fitted level starts at one.
 VELOCITY_SCALE, VELOCITY_START = float(WINDOW**2), 1.0
+# Width of the soft selection's softmins and threshold, in units of the mean candidate distance (0.03 was
+# tried: worse on both held-out sets at every count but the smallest, -15.1 % to -9.8 %).
+TEMPERATURE = 0.05
 
 
 class Library(eqx.Module):
@@ -264,7 +267,7 @@ def main(argv=None):
                 key=jax.random.key(args.seed),
                 steps=steps,
                 learning_rate=0.05,
-                temperature=0.05,
+                temperature=TEMPERATURE,
                 density=COUNTS,
                 joint_groups=groups if variant.startswith("tied") else None,
                 fit=("joints", "frames", "momentum", *(("velocity",) if velocity else ())),
