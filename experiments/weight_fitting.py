@@ -71,7 +71,7 @@ TERMS = ("skate", "acceleration", "linear", "angular")
 # how far each joint moves over a window with where it is; its fitted level starts at one.
 VELOCITY_SCALE, VELOCITY_START = float(WINDOW**2), 1.0
 # Width of the soft selection's softmins and threshold, in units of the mean candidate distance (0.03 was
-# tried: worse on both held-out sets at every count but the smallest, -15.1 % to -9.8 %).
+# tried: -15.1/-15.4/-22.6 % on CMU, -12.1/-9.8/-18.5 % on Bandai; no better at any count, worse at five of six).
 TEMPERATURE = 0.05
 
 
