@@ -125,14 +125,28 @@ def evaluate(lib, test, distances, scales, rng):
     """
     block = test[:, None] & test[None, :]
     masks = {}
+    ungated = [name for name, (_, gate) in distances.items() if np.all(gate)]
+    uniform = distances["uniform"][0]
     for target in sorted({max(int(round(f * test.sum())), 4) for f in COUNTS}):
-        for name, (d, gate) in distances.items():
-            mask = fitting.top_transitions(lib.database, d, count=target, where=block & gate)
+
+        def top(name, count):
+            d, gate = distances[name]
+            return fitting.top_transitions(lib.database, d, count=count, where=block & gate)
+
+        chosen = {name: top(name, target) for name in ungated}
+        # An ungated metric with fewer candidates than `target` (a tiny test set) sets the count for all of them.
+        count = min(int(m.sum()) for m in chosen.values())
+        if count < target:
+            chosen = {name: top(name, count) for name in ungated}
+        masks.update({(name, target): m for name, m in chosen.items()})
+        for name in distances:
+            if name in ungated:
+                continue
+            mask = top(name, count)
             masks[name, target] = mask
-            if int(mask.sum()) < target:
-                uniform, everywhere = distances["uniform"]
+            if int(mask.sum()) < count:
                 masks[f"uniform (at {name}'s count)", target] = fitting.top_transitions(
-                    lib.database, uniform, count=int(mask.sum()), where=block & everywhere
+                    lib.database, uniform, count=int(mask.sum()), where=block
                 )
     pairs = np.concatenate([np.argwhere(m) for m in masks.values()])
     costs, valid = fitting.candidate_costs(
