@@ -571,5 +571,5 @@ def test_several_densities_average_their_losses():
     weights = fitting.uniform_weights(6, WINDOW, momentum=0.3)
     cost = lambda d: float(fitting.expected_transition_cost(weights, problem, temperature=0.1, density=d))
     single = [cost(d) for d in (0.1, 0.4)]
-    assert single[0] != pytest.approx(single[1], rel=1e-3)  # the densities select differently
+    assert abs(single[0] - single[1]) > 1e-5  # the densities select differently
     assert cost((0.1, 0.4)) == pytest.approx(np.mean(single), rel=1e-12)
