@@ -648,7 +648,8 @@ def point_cloud_distance(
 
     A frame holding a NaN or infinite coordinate is confined to the pairs whose windows hold it: there `D`
     is `+inf` (never a local minimum, never below a threshold, so never a transition) and the alignment NaN
-    (there is no motion); every other entry, and its gradient, is what it would be without that frame.
+    (there is no motion); every other entry, and its gradient, is what it would be without that frame (up
+    to rounding: 1e-10 relative in float64 on the CMU walks, `tests/test_distances.py`).
     No error is raised, since a value-dependent error would stop a whole database for one bad frame.
     """
     s = _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense=True)
