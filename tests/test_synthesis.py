@@ -108,11 +108,12 @@ def test_synthesised_bvh_loads_back_and_blends_are_smooth(setup, tmp_path):
     )
 
 
-def test_follow_path_starts_on_the_path_and_beats_random_walks(setup):
+@pytest.mark.parametrize("method,horizon", [("branch_and_bound", 30), ("greedy", 2)])
+def test_follow_path_starts_on_the_path_and_beats_random_walks(setup, method, horizon):
     source, _, db, graph = setup
     heading = 0.7
     path = np.array([[1.0, 2.0], [1.0 + 4.0 * np.cos(heading), 2.0 + 4.0 * np.sin(heading)]])
-    walk = jaxmotion.follow_path(graph, db, source, path, start=0, horizon=2)
+    walk = jaxmotion.follow_path(graph, db, source, path, start=0, method=method, horizon=horizon)
 
     def deviation(w):
         root = np.asarray(jaxmotion.synthesize(source, db, graph, w).motion.root_translation)[:, [0, 2]]
