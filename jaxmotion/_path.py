@@ -1,19 +1,21 @@
 """Path following (Kovar, Gleicher & Pighin 2002): a walk of a motion graph whose root follows a floor path.
 
-The search here is greedy with a fixed look-ahead: at every node the first edge of the best continuation of
-`horizon` edges is taken.
+Two searches: Kovar's branch and bound over walks of a fixed number of frames (`_path_search`, the default),
+and a greedy one with a fixed look-ahead: at every node the first edge of the best continuation of `horizon`
+edges is taken.
 """
 
 from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 from jaxtyping import Float
 
-from ._alignment import Alignment
 from ._clips import concatenate
 from ._graph import MotionGraph
 from ._misc import HORIZONTAL, out_edges
 from ._motion import Motion
+from ._path_search import branch_and_bound_walk, place_on_path
 from ._sparse_transitions import TransitionSet
 from ._synthesis import Walk, _check_walk_graph, ease_weights
 from ._transitions import TransitionDatabase
@@ -69,15 +71,22 @@ def follow_path(
     path: Float[np.ndarray, "p 2"],
     *,
     start: int = 0,
-    horizon: int = 3,
+    method: Literal["branch_and_bound", "greedy"] = "branch_and_bound",
+    horizon: int | None = None,
+    keep: int | None = None,
+    max_expansions: int = 20_000,
     max_steps: int = 10_000,
 ) -> Walk:
-    """A walk whose root follows a path on the floor (Kovar et al.'s path synthesis, searched greedily).
+    """A walk whose root follows a path on the floor (Kovar et al.'s path synthesis).
 
-    The walk is placed so that its start node begins at the path's first point heading along it. Then, at
-    every node, all continuations of `horizon` edges are scored by the mean squared floor distance between the
-    root and the path point at the same arc length (the root's travelled distance); the first edge of the best
-    one is taken. It stops once the root has travelled the path's length.
+    The walk is placed so that its start node begins at the path's first point heading along it
+    (`place_on_path`); the error of a walk is Kovar's `Σ ‖P(s_i) − r_i‖²` between the root and the path point
+    at the same arc length. It stops once the root has travelled the path's length.
+
+    - `method="branch_and_bound"` (Kovar's): repeatedly the walk of `horizon` frames of least error (an exact
+        branch and bound, `branch_and_bound_walk`), of which the first `keep` frames are kept.
+    - `method="greedy"`: at every node, all continuations of `horizon` edges are scored by their mean squared
+        error; the first edge of the best one is taken.
 
     **Arguments:**
 
@@ -85,13 +94,36 @@ def follow_path(
     - `database`, `motions`: as for `synthesize`.
     - `path`: `(p, 2)` floor points `(x, z)`, metres, `p >= 2`.
     - `start`: the first node.
-    - `horizon`: edges looked ahead (the search costs out-degree ** horizon per step).
+    - `method`: the search.
+    - `horizon`: frames compared per search (branch and bound; default 30), or edges looked ahead (greedy,
+        which costs out-degree ** horizon per step; default 3).
+    - `keep`: frames kept of each best walk (branch and bound only; default `horizon // 3`).
+    - `max_expansions`: partial walks expanded per search at most (branch and bound only).
     - `max_steps`: give up after this many edges (`ValueError`).
 
     **Returns:**
 
     The `Walk`, its `transform` placing it on the path.
     """
+    if method == "branch_and_bound":
+        horizon = 30 if horizon is None else horizon
+        keep = max(horizon // 3, 1) if keep is None and isinstance(horizon, int) else keep
+        return branch_and_bound_walk(
+            graph,
+            database,
+            motions,
+            path,
+            start=start,
+            horizon=horizon,
+            keep=keep,
+            max_expansions=max_expansions,
+            max_steps=max_steps,
+        ).walk
+    if method != "greedy":
+        raise ValueError(f"follow_path: `method` must be 'branch_and_bound' or 'greedy', got {method!r}")
+    if keep is not None:
+        raise ValueError("follow_path: `keep` is for method='branch_and_bound' only")
+    horizon = 3 if horizon is None else horizon
     path = np.asarray(path, dtype=np.float64)
     if path.ndim != 2 or path.shape[1] != 2 or path.shape[0] < 2:
         raise ValueError(f"follow_path: `path` must have shape (p, 2) with p >= 2, got {path.shape}")
@@ -102,16 +134,7 @@ def follow_path(
     search = _PathSearch(graph, database, source, path)
     if search.length[-1] <= 0:
         raise ValueError("follow_path: `path` has zero length")
-    # Heading of the start node's clip over the next half second (or what is left of the clip). On the floor,
-    # R_y(theta) turns a direction of angle atan2(z, x) by -theta.
-    clip_end = int(database.clip_offsets[graph.node_clip[start] + 1])
-    first = int(graph.node_start[start])
-    ahead = min(first + max(int(source.frame_rate // 2), 1), clip_end - 1)
-    dx, _, dz = search.root[ahead] - search.root[first]
-    px, pz = path[1] - path[0]
-    theta = np.arctan2(dz, dx) - np.arctan2(pz, px)
-    turned = Alignment(np.asarray(theta), np.zeros(()), np.zeros(())).apply(search.root[first])[[*HORIZONTAL]]
-    placed = Alignment(np.asarray(theta), *(path[0] - turned))
+    placed = place_on_path(graph, database, source, path, start)
 
     transform = placed
     xz = transform.apply(search.root[graph.node_start[start] : graph.node_stop[start]])[:, HORIZONTAL]

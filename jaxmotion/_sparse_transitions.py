@@ -126,11 +126,15 @@ class PairAlignments:
         self._alignment = alignment
 
     def __getitem__(self, index) -> Alignment:
-        i, j = index
-        key = int(i) * self._windows + int(j)
-        n = int(np.searchsorted(self._keys, key))
-        if n >= self._keys.shape[0] or self._keys[n] != key:
-            raise KeyError(f"windows ({int(i)}, {int(j)}) are not a transition of this set")
+        i, j = (np.asarray(x, dtype=np.int64) for x in index)  # scalars or arrays of pairs
+        key = i * self._windows + j
+        n = np.minimum(np.searchsorted(self._keys, key), max(self._keys.shape[0] - 1, 0))
+        missing = (self._keys[n] != key) if self._keys.shape[0] else np.ones(key.shape, dtype=bool)
+        if np.any(missing):
+            bad = np.flatnonzero(np.ravel(missing))[0]
+            raise KeyError(
+                f"windows ({int(np.ravel(i)[bad])}, {int(np.ravel(j)[bad])}) are not a transition of this set"
+            )
         return self._alignment[n]
 
 
