@@ -34,6 +34,7 @@ from ._clips import concatenate
 from ._graph import MotionGraph
 from ._misc import HORIZONTAL, namespace, out_edges, safe_sqrt
 from ._motion import Motion
+from ._sparse_transitions import TransitionSet
 from ._synthesis import Walk, _check_walk_graph, ease_weights
 from ._transitions import TransitionDatabase
 
@@ -82,7 +83,9 @@ class EdgeTrajectories(eqx.Module):
             raise ValueError("EdgeTrajectories: `points`, `count` and `transform` disagree on the edges")
 
 
-def edge_trajectories(graph: MotionGraph, database: TransitionDatabase, motion: Motion) -> EdgeTrajectories:
+def edge_trajectories(
+    graph: MotionGraph, database: TransitionDatabase | TransitionSet, motion: Motion
+) -> EdgeTrajectories:
     """Tabulate the root floor trajectory each edge of `graph` plays (as `synthesize` plays it).
 
     **Arguments:**
@@ -122,7 +125,13 @@ def edge_trajectories(graph: MotionGraph, database: TransitionDatabase, motion: 
     frame_b = np.clip(np.where(slot[None] < count[:, None], frame_b, 0), 0, motion.num_frames - 1)
     alpha = np.asarray(ease_weights(k))
     weight = np.where(in_blend, alpha[np.minimum(slot, k - 1)][None], 0.0)
-    relative = jax.tree.map(lambda x: np.where(transition, np.asarray(x)[i, j], 0.0), database.alignment)
+
+    def scatter(x):  # the transitions' alignments, zeros (the identity) for continuations
+        out = np.zeros(i.shape, np.asarray(x).dtype)
+        out[transition] = np.asarray(x)
+        return out
+
+    relative = jax.tree.map(scatter, database.pair_alignments()[i[transition], j[transition]])
     root = jnp.asarray(motion.root_translation)[:, jnp.array(HORIZONTAL)]
     before = root[np.maximum(graph.node_stop[graph.edge_src] - 1, 0)]
     points, transform, arc = _tabulate(
@@ -469,7 +478,7 @@ class PathFollowing(eqx.Module):
 
 def place_on_path(
     graph: MotionGraph,
-    database: TransitionDatabase,
+    database: TransitionDatabase | TransitionSet,
     motion: Motion,
     path: Float[np.ndarray, "p 2"],
     start: int,
@@ -503,7 +512,7 @@ def place_on_path(
 
 def branch_and_bound_walk(
     graph: MotionGraph,
-    database: TransitionDatabase,
+    database: TransitionDatabase | TransitionSet,
     motions: Sequence[Motion] | Motion,
     path: Float[np.ndarray, "p 2"],
     *,
