@@ -7,19 +7,19 @@ solves the square system
     r(x) = (N − ⟨N, ĥ⟩ ĥ) + F(x) / (‖∇F‖ ‖x − c‖) ĥ = 0,
 
 whose first part (orthogonal to ĥ) is the reflection law and whose part along ĥ is the surface equation, by
-Newton's method (optimistix) from the best of a grid of camera rays. A second, guarded solve started at the
-root carries optimistix's implicit derivatives; where the search failed it is the identity map, so the
-derivative there is zero instead of a linear solve with a singular Jacobian.
+Newton's method from the best of a grid of camera rays. The root carries implicit derivatives
+(`lax.custom_root`); where the search failed the residual is replaced by the identity map, so the derivative
+there is zero instead of a linear solve with a singular Jacobian.
 There is no closed form: the forward projection of a non-central catadioptric camera with a quadric mirror
 is a polynomial equation of degree 6 (camera on the axis) or 8 (Agrawal, Taguchi & Ramalingam 2010).
 """
 
+import functools
 import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from ._camera import Camera, _float_array, _is_concrete, safe_norm, unit
@@ -51,7 +51,7 @@ class Projection(eqx.Module):
     - `status`: `(n,)`, one of `FOUND`, `NOT_VISIBLE`, `OUTSIDE_IMAGE`, `NOT_CONVERGED`.
     - `reflection_residual`: `(n,)`, `‖N × ĥ‖`, the sine of the angle between the normal and the bisector.
     - `surface_residual`: `(n,)`, `|F| / ‖∇F‖`, about the distance to the surface in metres.
-    - `steps`: `(n,)`, Newton steps taken (search and polish together).
+    - `steps`: `(n,)`, Newton (and Levenberg–Marquardt) steps taken.
     """
 
     mirror_points: Float[Array, "n 3"]
@@ -98,15 +98,12 @@ def reflection_residual(
 
     **Returns:** `r(x)`, shape `(3,)`, dimensionless.
     """
-    g = mirror.gradient(x)
-    n = unit(g)
-    h = bisector(x, scene_point, centre)
-    scale = safe_norm(g) * safe_norm(x - centre)
-    return n - jnp.dot(n, h) * h + mirror.implicit(x) / jnp.where(scale > 0, scale, 1.0) * h
+    column = lambda v: tuple(v[k, None] for k in range(3))
+    return jnp.concatenate(_residual_columns(mirror, column(x), column(scene_point), centre))
 
 
-# Points per batch of the initial-guess search: a batch's (points × grid) scores stay in cache.
-_GUESS_BATCH = 2048
+# Points per tile of the initial-guess search: a tile's (points × grid) scores stay in cache.
+_GUESS_TILE = 512
 
 
 class _GuessTable(eqx.Module):
@@ -128,52 +125,191 @@ def _guess_table(camera: Camera, mirror: MirrorOfRevolution, grid: int) -> _Gues
     return _GuessTable(points, jax.vmap(mirror.reflect)(points, rays), hit)
 
 
-def _initial_guess(table: _GuessTable, scene_point: Float[Array, "3"]) -> Float[Array, "3"]:
-    """The grid mirror point whose reflected ray points most nearly at the scene point."""
-    # Written with matrix-vector products so that batches of points become matrix products.
-    along = table.reflected @ scene_point - jnp.sum(table.points * table.reflected, axis=1)
-    dist2 = scene_point @ scene_point - 2 * (table.points @ scene_point) + jnp.sum(table.points**2, axis=1)
-    cosine = jnp.where(table.hit, along * jax.lax.rsqrt(jnp.maximum(dist2, 1e-300)), -jnp.inf)
-    # max, then the first index attaining it: much faster on CPU than argmax's variadic reduction.
-    first = jnp.min(jnp.where(cosine == jnp.max(cosine), jnp.arange(cosine.shape[0]), cosine.shape[0] - 1))
-    return table.points[first]
+def _initial_guesses(table: _GuessTable, scene_points: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
+    """For each scene point, the grid mirror point whose reflected ray points most nearly at it."""
+    # The cosine ⟨d, P − q⟩ / ‖P − q‖ for every point P and grid ray (q, d), from one matrix product per tile:
+    # P · [d | −2q] gives ⟨d, P⟩ and −2⟨q, P⟩ for the whole tile at once.
+    weights = jnp.concatenate([table.reflected.T, -2 * table.points.T], axis=1)
+    offset = jnp.sum(table.points * table.reflected, axis=1)
+    squares = jnp.sum(table.points**2, axis=1)
+    g = table.points.shape[0]
+
+    def best(points):
+        products = points @ weights
+        along = products[:, :g] - offset[None]
+        dist2 = products[:, g:] + squares[None] + jnp.sum(points**2, axis=1, keepdims=True)
+        cosine = jnp.where(table.hit[None], along * jax.lax.rsqrt(jnp.maximum(dist2, 1e-300)), -jnp.inf)
+        return jnp.argmax(cosine, axis=1)
+
+    n = scene_points.shape[0]
+    tile = min(n, _GUESS_TILE)
+    padded = jnp.pad(scene_points, ((0, -n % tile), (0, 0)))
+    index = jax.lax.map(best, padded.reshape(-1, tile, 3)).reshape(-1)[:n]
+    return table.points[index]
 
 
-def _residual_fn(x, args):
-    mirror, scene_point, centre = args
-    return reflection_residual(mirror, x, scene_point, centre)
+# The solver works on tiles of points as triples of `(t,)` arrays, with the 3-vector algebra written out
+# component by component: XLA then fuses a Newton step into a few elementwise loops, where vmapped per-point
+# code (size-3 reductions, stacks and slices) breaks into dozens of passes over memory and recomputes shared
+# terms inside its fusions.
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def _guarded_residual_fn(x, args):
-    problem, converged, anchor = args
-    # Where the search failed, the identity map x − anchor: its Jacobian is I, so the implicit derivative
-    # (a linear solve with this Jacobian) is zero there instead of a solve with a singular or non-finite one.
-    return jnp.where(converged, _residual_fn(x, problem), x - anchor)
+def _norm(a):
+    squared = _dot(a, a)
+    positive = squared > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
 
 
-def _search(solver, camera, mirror, scene_point, x0, max_steps):
-    """Solve for the reflection point without derivatives; returns the point, success, and steps."""
-    problem = jax.lax.stop_gradient((mirror, scene_point, camera.centre))
-    sol = optx.root_find(_residual_fn, solver, x0, args=problem, max_steps=max_steps, throw=False)
-    converged = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
-    return jnp.where(converged, sol.value, x0), converged, sol.stats["num_steps"]
+def _scale(s, a):
+    return tuple(s * ai for ai in a)
 
 
-def _polish(solver, camera, mirror, scene_point, anchor, converged, max_steps):
-    """Re-solve from the found root: the solve that optimistix differentiates implicitly (forward and reverse
-    mode) with respect to the mirror, the camera and the scene point. It takes a step or two."""
-    problem = (mirror, scene_point, camera.centre)
-    sol = optx.root_find(
-        _guarded_residual_fn,
-        solver,
-        anchor,
-        args=(problem, converged, anchor),
-        max_steps=max_steps,
-        throw=False,
-        adjoint=optx.ImplicitAdjoint(),
+def _add(a, b):
+    return tuple(ai + bi for ai, bi in zip(a, b, strict=True))
+
+
+def _sub(a, b):
+    return tuple(ai - bi for ai, bi in zip(a, b, strict=True))
+
+
+def _unit(a):
+    norm = _norm(a)
+    return _scale(1 / jnp.where(norm > 0, norm, 1.0), a)
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _residual_columns(mirror, x, scene_points, centre):
+    """`reflection_residual` of the points `x` and `scene_points`, triples of `(t,)` arrays."""
+    points = jnp.stack(x, axis=-1)
+    g = jax.vmap(mirror.gradient)(points)
+    g = (g[:, 0], g[:, 1], g[:, 2])
+    f = jax.vmap(mirror.implicit)(points)
+    n = _unit(g)
+    to_centre = tuple(ci - xi for ci, xi in zip(centre, x, strict=True))
+    h = _unit(_add(_unit(_sub(scene_points, x)), _unit(to_centre)))
+    scale = _norm(g) * _norm(to_centre)
+    return _add(_sub(n, _scale(_dot(n, h), h)), _scale(f / jnp.where(scale > 0, scale, 1.0), h))
+
+
+def _solve3(c0, c1, c2, b):
+    """`J⁻¹ b` for the matrices `J = [c0 c1 c2]` given by their columns (triples), by the adjugate: a closed
+    form of a few dozen flops, where a batched LAPACK LU of 3 × 3 matrices costs a library call per point. A
+    singular `J` gives a non-finite result, which the callers treat as failure."""
+    a0, a1, a2 = _cross(c1, c2), _cross(c2, c0), _cross(c0, c1)
+    inverse_det = 1 / _dot(c0, a0)
+    return (_dot(a0, b) * inverse_det, _dot(a1, b) * inverse_det, _dot(a2, b) * inverse_det)
+
+
+def _newton_tile(mirror, scene_points, centre, x0, *, rtol, atol, max_steps, damped):
+    """Newton's method (or, `damped`, Levenberg–Marquardt) on `reflection_residual` for a tile of points
+    (triples of `(t,)` arrays) from `x0`, without derivatives; returns the points, success and steps per
+    point.
+
+    Termination per point is optimistix's Cauchy test: the last step is below `atol + rtol |x|` (max norm) and
+    the residual it started from below `atol`. A point stops when it converges or its iterate is no longer
+    finite; the tile stops when every point has, or after `max_steps`. Written out rather than vmapping
+    `optx.root_find`: over 10⁵ points the generic solver's LU solves and bookkeeping cost several times the
+    arithmetic, and a tile runs only as long as its own slowest point, not the slowest of all."""
+    residual = lambda x: _residual_columns(mirror, x, scene_points, centre)
+    zero, one = jnp.zeros_like(x0[0]), jnp.ones_like(x0[0])
+    basis = [tuple(one if i == k else zero for i in range(3)) for k in range(3)]
+
+    def step(state):
+        x, converged, failed, steps, damping, k = state
+        r = residual(x)
+        c0, c1, c2 = (jax.jvp(residual, (x,), (e,))[1] for e in basis)
+        if damped:
+            # (JᵀJ + λ diag(JᵀJ)) δ = Jᵀ r; the step is kept only if it lowers ‖r‖, and λ adapts.
+            g = [[_dot(u, v) for v in (c0, c1, c2)] for u in (c0, c1, c2)]
+            columns = [tuple(g[i][j] * (1 + damping * (i == j)) for i in range(3)) for j in range(3)]
+            dx = _solve3(*columns, (_dot(c0, r), _dot(c1, r), _dot(c2, r)))
+            trial = _sub(x, dx)
+            r_trial = residual(trial)
+            better = _dot(r_trial, r_trial) < _dot(r, r)
+            x_new = tuple(jnp.where(better, a, b) for a, b in zip(trial, x, strict=True))
+            damping = jnp.where(better, damping / 3, damping * 4)
+        else:
+            dx = _solve3(c0, c1, c2, r)
+            x_new = _sub(x, dx)
+        small = functools.reduce(
+            jnp.logical_and, [jnp.abs(d) < atol + rtol * jnp.abs(a) for d, a in zip(dx, x_new, strict=True)]
+        )
+        done = small & functools.reduce(jnp.logical_and, [jnp.abs(ri) < atol for ri in r])
+        bad = ~functools.reduce(jnp.logical_and, [jnp.isfinite(a) for a in x_new])
+        active = ~converged & ~failed
+        return (
+            tuple(jnp.where(active, a, b) for a, b in zip(x_new, x, strict=True)),
+            converged | (active & done),
+            failed | (active & bad & ~done),
+            steps + active,
+            damping,
+            k + 1,
+        )
+
+    def keep_going(state):
+        _, converged, failed, _, _, k = state
+        return jnp.any(~converged & ~failed) & (k < max_steps)
+
+    false = jnp.zeros(zero.shape, bool)
+    init = (
+        x0,
+        false,
+        false,
+        jnp.zeros(zero.shape, int),
+        jnp.full(zero.shape, 1e-3, zero.dtype),
+        jnp.array(0),
     )
-    converged = converged & (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
-    return jnp.where(converged, sol.value, anchor), converged, sol.stats["num_steps"]
+    x, converged, _, steps, _, _ = jax.lax.while_loop(keep_going, step, init)
+    x = jnp.stack(x, axis=-1)
+    converged = converged & jnp.all(jnp.isfinite(x), axis=-1)
+    return jnp.where(converged[:, None], x, jnp.stack(x0, axis=-1)), converged, steps
+
+
+# Points per tile of the Newton search: small enough that a tile's state stays in cache and that a slow
+# point holds up few others, large enough to amortise the loop's per-iteration cost.
+_NEWTON_TILE = 1024
+
+
+def _search(camera, mirror, scene_points, x0, *, rtol, atol, max_steps, damped=False):
+    """Solve for the reflection points `(n, 3)` tile by tile, without derivatives; returns the points, success,
+    and steps."""
+    mirror, scene_points, centre = jax.lax.stop_gradient((mirror, scene_points, camera.centre))
+    n = scene_points.shape[0]
+    tile = min(n, _NEWTON_TILE)
+    # Padding repeats the last point, which costs its tile no extra steps.
+    pad = lambda a: jnp.pad(a, ((0, -n % tile), (0, 0)), mode="edge").reshape(-1, tile, 3)
+    columns = lambda a: (a[:, 0], a[:, 1], a[:, 2])
+
+    def solve(args):
+        p, x = args
+        options = {"rtol": rtol, "atol": atol, "max_steps": max_steps, "damped": damped}
+        return _newton_tile(mirror, columns(p), columns(centre[None]), columns(x), **options)
+
+    x, converged, steps = jax.lax.map(solve, (pad(scene_points), pad(x0)))
+    return x.reshape(-1, 3)[:n], converged.reshape(-1)[:n], steps.reshape(-1)[:n]
+
+
+def _tangent_solve(linear, y):
+    jacobian = jax.jacfwd(linear)(y)
+    return jnp.stack(_solve3(jacobian[:, 0], jacobian[:, 1], jacobian[:, 2], y))
+
+
+def _implicit(camera, mirror, scene_point, root, converged):
+    """The found root, now carrying implicit derivatives (forward and reverse mode) with respect to the
+    mirror, the camera and the scene point: `dx = −J⁻¹ ∂r/∂θ dθ` by `lax.custom_root`, whose solve returns the
+    root already found. Where the search failed the residual is the identity map `x − root`, so the
+    derivative there is zero instead of a linear solve with a singular Jacobian."""
+    root = jax.lax.stop_gradient(root)
+
+    def guarded(x):
+        return jnp.where(converged, reflection_residual(mirror, x, scene_point, camera.centre), x - root)
+
+    return jax.lax.custom_root(guarded, root, lambda _, x0: x0, _tangent_solve)
 
 
 def _classify(camera, mirror, x, scene_point, converged):
@@ -201,23 +337,22 @@ def _classify(camera, mirror, x, scene_point, converged):
 @eqx.filter_jit
 def _forward_project(camera, mirror, scene_points, table, *, rtol, atol, max_steps, fallback):
     n = scene_points.shape[0]
-    guesses = jax.lax.map(lambda p: _initial_guess(table, p), scene_points, batch_size=_GUESS_BATCH)
-    newton = optx.Newton(rtol=rtol, atol=atol)
-    search = jax.vmap(_search, in_axes=(None, None, None, 0, 0, None))
-    x, converged, steps = search(newton, camera, mirror, scene_points, guesses, max_steps)
+    guesses = _initial_guesses(table, scene_points)
+    tolerances = {"rtol": rtol, "atol": atol, "max_steps": max_steps}
+    search = lambda points, starts, damped=False: _search(
+        camera, mirror, points, starts, damped=damped, **tolerances
+    )
+    x, converged, steps = search(scene_points, guesses)
     if fallback > 0:
-        # Newton diverges from poor starts (reflections grazing the rim); Levenberg–Marquardt is about three
-        # times dearer but far more robust, so it re-solves only the (at most) k points Newton failed on.
-        # (skipped when Newton failed nowhere.)
+        # Newton diverges from poor starts (reflections grazing the rim); Levenberg–Marquardt is dearer but
+        # far more robust, so it re-solves only the (at most) k points Newton failed on (skipped when Newton
+        # failed nowhere).
         k = min(n, math.ceil(fallback * n))
-        lm = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
 
         def retry_failed(state):
             x, converged, steps = state
             retry = jnp.argsort(converged)[:k]
-            x_lm, converged_lm, steps_lm = search(
-                lm, camera, mirror, scene_points[retry], guesses[retry], max_steps
-            )
+            x_lm, converged_lm, steps_lm = search(scene_points[retry], guesses[retry], True)
             use = ~converged[retry] & converged_lm
             return (
                 x.at[retry].set(jnp.where(use[:, None], x_lm, x[retry])),
@@ -228,8 +363,7 @@ def _forward_project(camera, mirror, scene_points, table, *, rtol, atol, max_ste
         x, converged, steps = jax.lax.cond(
             jnp.all(converged), lambda state: state, retry_failed, (x, converged, steps)
         )
-    polish = jax.vmap(_polish, in_axes=(None, None, None, 0, 0, 0, None))
-    x, converged, polish_steps = polish(newton, camera, mirror, scene_points, x, converged, max_steps)
+    x = jax.vmap(_implicit, in_axes=(None, None, 0, 0, 0))(camera, mirror, scene_points, x, converged)
 
     def report(x, scene_point, converged):
         status = _classify(camera, mirror, x, scene_point, converged)
@@ -240,7 +374,7 @@ def _forward_project(camera, mirror, scene_points, table, *, rtol, atol, max_ste
         return camera.project(x), status, sine, off_surface
 
     m, status, sine, off_surface = jax.vmap(report)(x, scene_points, converged)
-    return Projection(x, m, status == FOUND, status, sine, off_surface, steps + polish_steps)
+    return Projection(x, m, status == FOUND, status, sine, off_surface, steps)
 
 
 def forward_project(
