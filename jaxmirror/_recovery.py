@@ -263,14 +263,23 @@ class _Samples(eqx.Module):
     m_dot: Float[Array, "n 2"]
     scene_points: Float[Array, "n 3"]
 
-    def __call__(self, t):
+    def at(self, interval, t):
+        """The data at `t`, which lies in `[τ_interval, τ_interval+1]` (no search)."""
         n = self.taus.shape[0]
-        interval = jnp.clip(jnp.searchsorted(self.taus, t, side="right", method="compare_all") - 1, 0, n - 2)
         # The stencil straddles the interval where it can: nodes k-1 .. k+2 for t in [τ_k, τ_k+1].
         start = jnp.clip(interval - 1, 0, n - 4)
         index = start + jnp.arange(4)
         w = _cubic_weights(self.taus[index], t)
         return w @ self.m[index], w @ self.m_dot[index], w @ self.scene_points[index]
+
+    def at_stages(self, steps: int):
+        """The data at every RK4 stage time of `steps` equal steps per interval, as `rk4`'s `inputs`: leading
+        axes `(n - 1, 2 * steps + 1)`. Computed all at once, outside the integration loop."""
+        n = self.taus.shape[0]
+        interval = jnp.arange(n - 1)
+        fraction = jnp.arange(2 * steps + 1) / (2 * steps)
+        t = self.taus[:-1, None] + (self.taus[1:] - self.taus[:-1])[:, None] * fraction[None, :]
+        return jax.vmap(jax.vmap(self.at, in_axes=(None, 0)))(interval, t)
 
 
 class Recovery(eqx.Module):
@@ -318,28 +327,25 @@ def _metric_data(camera, taus, image_points, scene_points, image_flow, *, pixels
 
 
 def _vector_field(method, centre, focal):
+    # The image data at the stage times come precomputed, as rk4's inputs: the field's `args` is (None, data).
     if method == "paper":
-        return lambda t, x, data: paper_velocity(x, *data(t)[:2], centre, focal)
+        return lambda t, x, args: paper_velocity(x, *args[1][:2], centre, focal)
     if method == "specular":
-        return lambda t, x, data: specular_velocity(x, *data(t), centre, focal)
-
-    def depth_field(t, depth, data):
-        m, m_dot, scene_point = data(t)
-        return depth_velocity(depth, m, m_dot, scene_point, centre, focal)
-
-    return depth_field
+        return lambda t, x, args: specular_velocity(x, *args[1], centre, focal)
+    return lambda t, depth, args: depth_velocity(depth, *args[1], centre, focal)
 
 
 def _integrate(method, data: _Samples, x0_aligned, centre, focal, *, steps, checkpoint):
     """Mirror points (camera-aligned frame) at the samples, starting from `x0_aligned` at the first sample."""
     field = _vector_field(method, centre, focal)
+    options = {"steps": steps, "checkpoint": checkpoint, "inputs": data.at_stages(steps)}
     if method == "depth":
         ray0, _ = camera_ray(data.m[0], data.m_dot[0], focal)
         depth0 = jnp.dot(x0_aligned - centre, ray0)
-        depths = rk4(field, depth0, data.taus, data, steps=steps, checkpoint=checkpoint)
+        depths = rk4(field, depth0, data.taus, **options)
         rays = jax.vmap(lambda m, md: camera_ray(m, md, focal)[0])(data.m, data.m_dot)
         return centre[None, :] + depths[:, None] * rays
-    return rk4(field, x0_aligned, data.taus, data, steps=steps, checkpoint=checkpoint)
+    return rk4(field, x0_aligned, data.taus, **options)
 
 
 def _diagnostics(method, data: _Samples, points, centre, focal, rank_rtol):

@@ -8,11 +8,17 @@ import jax.tree_util as jtu
 from jaxtyping import ArrayLike, Float, PyTree
 
 
+# Intervals per iteration of the integration loop: unrolling shares the loop's per-iteration cost.
+_UNROLL = 1
+
+
 def _axpy(a, x, y):
     return jtu.tree_map(lambda xi, yi: yi + a * xi, x, y)
 
 
-def rk4_step(vector_field: Callable, t: ArrayLike, y: PyTree, h: ArrayLike, args: PyTree) -> PyTree:
+def rk4_step(
+    vector_field: Callable, t: ArrayLike, y: PyTree, h: ArrayLike, args: PyTree, stage_args: tuple | None = None
+) -> PyTree:
     """One classical RK4 step of `dy/dt = vector_field(t, y, args)`.
 
     **Arguments:**
@@ -22,15 +28,18 @@ def rk4_step(vector_field: Callable, t: ArrayLike, y: PyTree, h: ArrayLike, args
     - `y`: the state at `t`, any pytree of arrays.
     - `h`: the step (may be negative).
     - `args`: parameters passed through to `vector_field`.
+    - `stage_args`: `None`, or the arguments for the stages at `t`, `t + h/2` and `t + h` (three pytrees),
+      which then replace `args`.
 
     **Returns:**
 
     The state at `t + h`.
     """
-    k1 = vector_field(t, y, args)
-    k2 = vector_field(t + h / 2, _axpy(h / 2, k1, y), args)
-    k3 = vector_field(t + h / 2, _axpy(h / 2, k2, y), args)
-    k4 = vector_field(t + h, _axpy(h, k3, y), args)
+    start, middle, end = (args, args, args) if stage_args is None else stage_args
+    k1 = vector_field(t, y, start)
+    k2 = vector_field(t + h / 2, _axpy(h / 2, k1, y), middle)
+    k3 = vector_field(t + h / 2, _axpy(h / 2, k2, y), middle)
+    k4 = vector_field(t + h, _axpy(h, k3, y), end)
     return jtu.tree_map(lambda yi, a, b, c, d: yi + (h / 6) * (a + 2 * b + 2 * c + d), y, k1, k2, k3, k4)
 
 
@@ -42,6 +51,7 @@ def rk4(
     *,
     steps: int = 1,
     checkpoint: bool = False,
+    inputs: PyTree | None = None,
 ) -> PyTree:
     """Integrate `dy/dt = vector_field(t, y, args)` from `ts[0]` with fixed RK4 steps, output at every `ts`.
 
@@ -58,6 +68,10 @@ def rk4(
     - `steps`: RK4 steps per output interval (static, `>= 1`).
     - `checkpoint`: wrap each output interval in `jax.checkpoint`, so reverse mode stores one state per
       output time instead of every stage (memory `O(n)` instead of `O(n * steps * 4)`, one more forward pass).
+    - `inputs`: `None`, or a driving input known at the stage times: a pytree whose leaves have leading axes
+      `(n - 1, 2 * steps + 1)`, entry `[i, j]` the input at `ts[i] + j h / 2` (`h` the step of interval `i`);
+      `vector_field` then receives `(args, u)` with `u` the input at its stage. Inputs read off data by
+      interpolation are best computed this way, all at once, rather than looked up inside the loop.
 
     **Returns:**
 
@@ -70,21 +84,34 @@ def rk4(
     if ts.ndim != 1 or ts.shape[0] < 1:
         raise ValueError(f"rk4: `ts` must have shape (n,) with n >= 1, got {ts.shape}")
 
-    def interval(y, t_pair):
-        t_start, t_end = t_pair
+    if inputs is not None:
+        expected = (ts.shape[0] - 1, 2 * steps + 1)
+        for leaf in jtu.tree_leaves(inputs):
+            if leaf.shape[:2] != expected:
+                raise ValueError(f"rk4: `inputs` leaves must have leading axes {expected}, got {leaf.shape}")
+
+    def interval(y, xs):
+        (t_start, t_end), u = xs
         h = (t_end - t_start) / steps
 
         def body(i, y):
-            return rk4_step(vector_field, t_start + i * h, y, h, args)
+            stages = None
+            if u is not None:
+                stages = tuple(
+                    (args, jtu.tree_map(lambda a, j=j: a[2 * i + j], u)) for j in range(3)
+                )
+            return rk4_step(vector_field, t_start + i * h, y, h, args, stages)
 
-        return jax.lax.fori_loop(0, steps, body, y)
+        # A single step is called directly: a loop of one iteration still costs a loop's overhead.
+        return body(0, y) if steps == 1 else jax.lax.fori_loop(0, steps, body, y)
 
     if checkpoint:
         interval = jax.checkpoint(interval)
 
-    def scan_body(y, t_pair):
-        y_next = interval(y, t_pair)
+    def scan_body(y, xs):
+        y_next = interval(y, xs)
         return y_next, y_next
 
-    _, ys = jax.lax.scan(scan_body, y0, (ts[:-1], ts[1:]))
+    _, ys = jax.lax.scan(scan_body, y0, ((ts[:-1], ts[1:]), inputs), unroll=_UNROLL)
     return jtu.tree_map(lambda first, rest: jnp.concatenate([first[None], rest], axis=0), y0, ys)
+
