@@ -20,21 +20,35 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int
+import optimistix as optx
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._camera import Camera, _float_array, _is_concrete, safe_norm, unit
+from ._camera import Camera
 from ._mirrors import MirrorOfRevolution
+from ._misc import float_array, is_concrete, safe_norm, tiny, unit
 
-FOUND = 0
-"""Status: the reflection was found and its image point lies in the image."""
-NOT_VISIBLE = 1
-"""Status: a reflection exists but cannot be seen (off the mirror's sheet or rim, occluded, behind the camera,
-or the scene point is behind the mirror)."""
-OUTSIDE_IMAGE = 2
-"""Status: the reflection is visible but its image point falls outside the image."""
-NOT_CONVERGED = 3
-"""Status: Newton's method found no reflection point (the usual outcome when there is none facing the
-camera, as for most points hidden behind the mirror, or when no camera ray reaches the mirror)."""
+
+class ProjectionStatus(eqx.Enumeration):
+    """The status of each point of a `forward_project` (also exported as `jm.FOUND`, `jm.NOT_VISIBLE`,
+    `jm.OUTSIDE_IMAGE`, `jm.NOT_CONVERGED`). Compare with `==`: `projection.status == ProjectionStatus.found`
+    is a boolean array."""
+
+    found = "The reflection was found and its image point lies in the image."
+    not_visible = (
+        "A reflection exists but cannot be seen (off the mirror's sheet or rim, occluded, behind the camera, or "
+        "the scene point is behind the mirror)."
+    )
+    outside_image = "The reflection is visible but its image point falls outside the image."
+    not_converged = (
+        "The solver found no reflection point (the usual outcome when there is none facing the camera, as for "
+        "most points hidden behind the mirror, or when no camera ray reaches the mirror)."
+    )
+
+
+FOUND = ProjectionStatus.found
+NOT_VISIBLE = ProjectionStatus.not_visible
+OUTSIDE_IMAGE = ProjectionStatus.outside_image
+NOT_CONVERGED = ProjectionStatus.not_converged
 
 
 class Projection(eqx.Module):
@@ -47,8 +61,9 @@ class Projection(eqx.Module):
 
     - `mirror_points`: `(n, 3)`, the reflection points on the mirror.
     - `image_points`: `(n, 2)`, their metric image coordinates.
-    - `ok`: `(n,)`, `status == FOUND`.
-    - `status`: `(n,)`, one of `FOUND`, `NOT_VISIBLE`, `OUTSIDE_IMAGE`, `NOT_CONVERGED`.
+    - `ok`: `(n,)`, `status == ProjectionStatus.found`.
+    - `status`: a `ProjectionStatus` per point (`(n,)`): `found`, `not_visible`, `outside_image` or
+      `not_converged`.
     - `reflection_residual`: `(n,)`, `‖N × ĥ‖`, the sine of the angle between the normal and the bisector.
     - `surface_residual`: `(n,)`, `|F| / ‖∇F‖`, about the distance to the surface in metres.
     - `steps`: `(n,)`, Newton (and Levenberg–Marquardt) steps taken.
@@ -57,14 +72,14 @@ class Projection(eqx.Module):
     mirror_points: Float[Array, "n 3"]
     image_points: Float[Array, "n 2"]
     ok: Bool[Array, " n"]
-    status: Int[Array, " n"]
+    status: ProjectionStatus
     reflection_residual: Float[Array, " n"]
     surface_residual: Float[Array, " n"]
     steps: Int[Array, " n"]
 
 
 def bisector(
-    x: Float[Array, "3"], scene_point: Float[Array, "3"], centre: Float[Array, "3"]
+    x: Float[ArrayLike, "3"], scene_point: Float[ArrayLike, "3"], centre: Float[ArrayLike, "3"]
 ) -> Float[Array, "3"]:
     """The unit bisector of the directions from `x` to the scene point and to the camera centre.
 
@@ -83,9 +98,9 @@ def bisector(
 
 def reflection_residual(
     mirror: MirrorOfRevolution,
-    x: Float[Array, "3"],
-    scene_point: Float[Array, "3"],
-    centre: Float[Array, "3"],
+    x: Float[ArrayLike, "3"],
+    scene_point: Float[ArrayLike, "3"],
+    centre: Float[ArrayLike, "3"],
 ) -> Float[Array, "3"]:
     """The residual `r(x)` that `forward_project` drives to zero (see the module docstring).
 
@@ -101,6 +116,10 @@ def reflection_residual(
     column = lambda v: tuple(v[k, None] for k in range(3))
     return jnp.concatenate(_residual_columns(mirror, column(x), column(scene_point), centre))
 
+
+# forward_project's default solvers (tolerances in metres on the step; see its docstring).
+_NEWTON = optx.Newton(rtol=1e-12, atol=1e-14)
+_LEVENBERG_MARQUARDT = optx.LevenbergMarquardt(rtol=1e-12, atol=1e-14)
 
 # Points per tile of the initial-guess search: a tile's (points × grid) scores stay in cache.
 _GUESS_TILE = 512
@@ -138,8 +157,10 @@ def _initial_guesses(table: _GuessTable, scene_points: Float[Array, "n 3"]) -> F
         products = points @ weights
         along = products[:, :g] - offset[None]
         dist2 = products[:, g:] + squares[None] + jnp.sum(points**2, axis=1, keepdims=True)
-        cosine = jnp.where(table.hit[None], along * jax.lax.rsqrt(jnp.maximum(dist2, 1e-300)), -jnp.inf)
-        return jnp.argmax(cosine, axis=1)
+        cosine = jnp.where(table.hit[None], along * jax.lax.rsqrt(jnp.maximum(dist2, tiny(dist2))), -jnp.inf)
+        # max, then the first index attaining it: much faster on CPU than argmax's variadic reduction.
+        first = jnp.where(cosine == jnp.max(cosine, axis=1, keepdims=True), jnp.arange(g)[None], g - 1)
+        return jnp.min(first, axis=1)
 
     n = scene_points.shape[0]
     tile = min(n, _GUESS_TILE)
@@ -275,10 +296,39 @@ def _newton_tile(mirror, scene_points, centre, x0, *, rtol, atol, max_steps, dam
 _NEWTON_TILE = 1024
 
 
-def _search(camera, mirror, scene_points, x0, *, rtol, atol, max_steps, damped=False):
-    """Solve for the reflection points `(n, 3)` tile by tile, without derivatives; returns the points, success,
-    and steps."""
+def _written_out(solver) -> tuple[str, float, float] | None:
+    """`("newton" | "levenberg_marquardt", rtol, atol)` when `solver` is one `_newton_tile` reproduces:
+    optimistix's `Newton` (Cauchy termination) or `LevenbergMarquardt`, with the default max norm. Other
+    solvers run through `optx.root_find` / `optx.least_squares` instead."""
+    if type(solver) is optx.Newton and solver.cauchy_termination and solver.norm is optx.max_norm:
+        return "newton", solver.rtol, solver.atol
+    if type(solver) is optx.LevenbergMarquardt and solver.norm is optx.max_norm:
+        return "levenberg_marquardt", solver.rtol, solver.atol
+    return None
+
+
+def _residual_fn(x, args):
+    mirror, scene_point, centre = args
+    return reflection_residual(mirror, x, scene_point, centre)
+
+
+def _search_optimistix(solver, centre, mirror, scene_point, x0, max_steps):
+    """One point's solve by `optx.root_find` (which takes least-squares solvers too)."""
+    problem = (mirror, scene_point, centre)
+    sol = optx.root_find(_residual_fn, solver, x0, args=problem, max_steps=max_steps, throw=False)
+    converged = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
+    return jnp.where(converged, sol.value, x0), converged, sol.stats["num_steps"]
+
+
+def _search(solver, camera, mirror, scene_points, x0, max_steps):
+    """Solve for the reflection points `(n, 3)` without derivatives; returns the points, success, and steps.
+    Newton and Levenberg–Marquardt run written out, tile by tile (`_newton_tile`); other solvers vmapped."""
     mirror, scene_points, centre = jax.lax.stop_gradient((mirror, scene_points, camera.centre))
+    written = _written_out(solver)
+    if written is None:
+        search = jax.vmap(_search_optimistix, in_axes=(None, None, None, 0, 0, None))
+        return search(solver, centre, mirror, scene_points, x0, max_steps)
+    kind, rtol, atol = written
     n = scene_points.shape[0]
     tile = min(n, _NEWTON_TILE)
     # Padding repeats the last point, which costs its tile no extra steps.
@@ -287,7 +337,7 @@ def _search(camera, mirror, scene_points, x0, *, rtol, atol, max_steps, damped=F
 
     def solve(args):
         p, x = args
-        options = {"rtol": rtol, "atol": atol, "max_steps": max_steps, "damped": damped}
+        options = {"rtol": rtol, "atol": atol, "max_steps": max_steps, "damped": kind != "newton"}
         return _newton_tile(mirror, columns(p), columns(centre[None]), columns(x), **options)
 
     x, converged, steps = jax.lax.map(solve, (pad(scene_points), pad(x0)))
@@ -326,23 +376,17 @@ def _classify(camera, mirror, x, scene_point, converged):
     same_side = jnp.dot(n, scene_point - x) * jnp.dot(n, c - x) > 0
     visible = mirror.on_sheet(x) & (camera.depth(x) > 0) & unoccluded & unshadowed & same_side
     m = camera.project(x)
-    status = jnp.where(
-        ~converged,
-        NOT_CONVERGED,
-        jnp.where(~visible, NOT_VISIBLE, jnp.where(camera.in_image(m), FOUND, OUTSIDE_IMAGE)),
+    in_image = ProjectionStatus.where(camera.in_image(m), FOUND, OUTSIDE_IMAGE)
+    return ProjectionStatus.where(
+        ~converged, NOT_CONVERGED, ProjectionStatus.where(visible, in_image, NOT_VISIBLE)
     )
-    return status
 
 
 @eqx.filter_jit
-def _forward_project(camera, mirror, scene_points, table, *, rtol, atol, max_steps, fallback):
+def _forward_project(camera, mirror, scene_points, table, *, solver, fallback_solver, max_steps, fallback):
     n = scene_points.shape[0]
     guesses = _initial_guesses(table, scene_points)
-    tolerances = {"rtol": rtol, "atol": atol, "max_steps": max_steps}
-    search = lambda points, starts, damped=False: _search(
-        camera, mirror, points, starts, damped=damped, **tolerances
-    )
-    x, converged, steps = search(scene_points, guesses)
+    x, converged, steps = _search(solver, camera, mirror, scene_points, guesses, max_steps)
     if fallback > 0:
         # Newton diverges from poor starts (reflections grazing the rim); Levenberg–Marquardt is dearer but
         # far more robust, so it re-solves only the (at most) k points Newton failed on (skipped when Newton
@@ -352,7 +396,9 @@ def _forward_project(camera, mirror, scene_points, table, *, rtol, atol, max_ste
         def retry_failed(state):
             x, converged, steps = state
             retry = jnp.argsort(converged)[:k]
-            x_lm, converged_lm, steps_lm = search(scene_points[retry], guesses[retry], True)
+            x_lm, converged_lm, steps_lm = _search(
+                fallback_solver, camera, mirror, scene_points[retry], guesses[retry], max_steps
+            )
             use = ~converged[retry] & converged_lm
             return (
                 x.at[retry].set(jnp.where(use[:, None], x_lm, x[retry])),
@@ -370,7 +416,7 @@ def _forward_project(camera, mirror, scene_points, table, *, rtol, atol, max_ste
         g = mirror.gradient(x)
         h = bisector(x, scene_point, camera.centre)
         sine = safe_norm(jnp.cross(unit(g), h))
-        off_surface = jnp.abs(mirror.implicit(x)) / jnp.maximum(safe_norm(g), 1e-300)
+        off_surface = jnp.abs(mirror.implicit(x)) / jnp.maximum(safe_norm(g), tiny(g))
         return camera.project(x), status, sine, off_surface
 
     m, status, sine, off_surface = jax.vmap(report)(x, scene_points, converged)
@@ -380,11 +426,11 @@ def _forward_project(camera, mirror, scene_points, table, *, rtol, atol, max_ste
 def forward_project(
     camera: Camera,
     mirror: MirrorOfRevolution,
-    scene_points: Float[Array, "n 3"],
+    scene_points: Float[ArrayLike, "n 3"],
     *,
     grid: int = 16,
-    rtol: float = 1e-12,
-    atol: float = 1e-14,
+    solver: optx.AbstractRootFinder = _NEWTON,
+    fallback_solver: optx.AbstractRootFinder | optx.AbstractLeastSquaresSolver = _LEVENBERG_MARQUARDT,
     max_steps: int = 32,
     fallback: float = 0.125,
 ) -> Projection:
@@ -402,16 +448,21 @@ def forward_project(
     - `mirror`: any `MirrorOfRevolution`.
     - `scene_points`: shape `(n, 3)`.
     - `grid`: rays per image side for the initial guess (static).
-    - `rtol`, `atol`: Newton's tolerances on the step (relative, absolute in metres); `atol` also bounds the
-      dimensionless residual.
+    - `solver`: the optimistix root finder of the search (default Newton; `rtol`, `atol` are its tolerances
+      on the step, relative and absolute in metres; `atol` also bounds the dimensionless residual). Newton
+      and Levenberg–Marquardt with the default max norm run as a written-out kernel over tiles of points
+      with the same termination test; other solvers run through `optx.root_find`, vmapped. The derivatives
+      are implicit whatever the solver.
+    - `fallback_solver`: the solver that re-solves, from the same start, the points where `solver` fails
+      (default Levenberg–Marquardt, about three times dearer than Newton but far more robust).
     - `max_steps`: the step limit of each solve (static).
-    - `fallback`: the fraction of the points (static, in [0, 1]) that may be re-solved with
-      Levenberg–Marquardt from the same start where Newton fails; 0 switches the fallback off.
+    - `fallback`: the fraction of the points (static, in [0, 1]) that may be re-solved with `fallback_solver`;
+      0 switches the fallback off.
 
     **Returns:** a `Projection`. Raises `ValueError` for badly shaped input, and, when called outside a JAX
     transformation, when no ray of the camera reaches the mirror.
     """
-    scene_points = _float_array(scene_points)
+    scene_points = float_array(scene_points)
     if scene_points.ndim != 2 or scene_points.shape[1] != 3:
         raise ValueError(f"scene_points must have shape (n, 3), got {scene_points.shape}")
     if grid < 1 or max_steps < 1:
@@ -419,11 +470,18 @@ def forward_project(
     if not 0 <= fallback <= 1:
         raise ValueError(f"fallback must be a fraction in [0, 1], got {fallback}")
     table = _guess_table(camera, mirror, grid)
-    if _is_concrete(table.hit) and not bool(jnp.any(table.hit)):
+    if is_concrete(table.hit) and not bool(jnp.any(table.hit)):
         raise ValueError(
             "no camera ray reaches the mirror: the mirror sheet does not face the camera (check the mirror's "
             "parameters and opening, and the camera's centre and rotation)"
         )
     return _forward_project(
-        camera, mirror, scene_points, table, rtol=rtol, atol=atol, max_steps=max_steps, fallback=fallback
+        camera,
+        mirror,
+        scene_points,
+        table,
+        solver=solver,
+        fallback_solver=fallback_solver,
+        max_steps=max_steps,
+        fallback=fallback,
     )

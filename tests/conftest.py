@@ -1,23 +1,21 @@
-import os
-
 import jax
 import pytest
+from jaxtyping import install_import_hook
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+# Check every jaxtyping annotation of both packages at call time (dtypes, shapes, and shape names consistent
+# within a call), before anything imports them.
+install_import_hook(["jaxmirror", "jaxmotion"], "beartype.beartype")
 
 import jaxmotion  # noqa: E402
 
 
 @pytest.fixture(scope="session")
 def mocap_dir():
-    """The real motion-capture folder; skips (never in CI) with a message when it is absent."""
-    try:
-        return jaxmotion.mocap_dir()
-    except FileNotFoundError as error:
-        if os.environ.get("CI"):
-            raise
-        pytest.skip(str(error))
+    """The motion-capture folder: the sample data shipped in the package (or $JAXMOTION_MOCAP)."""
+    return jaxmotion.mocap_dir()
 
 
 @pytest.fixture(scope="session")
