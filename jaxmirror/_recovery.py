@@ -15,7 +15,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._camera import Camera
 from ._flow import savitzky_golay
-from ._misc import safe_norm, tiny
+from ._misc import safe_norm, safe_sqrt, tiny
 from ._reflection import bisector
 from ._rk4 import rk4
 
@@ -300,26 +300,166 @@ def _metric_data(camera, taus, image_points, scene_points, image_flow, *, pixels
     return _Samples(taus, image_points, image_flow, scene_aligned)
 
 
-def _vector_field(method, centre, focal):
-    # The image data at the stage times come precomputed, as rk4's inputs: the field's `args` is (None, data).
-    if method == "paper":
-        return lambda t, x, args: paper_velocity(x, *args[1][:2], centre, focal)
-    if method == "specular":
-        return lambda t, x, args: specular_velocity(x, *args[1], centre, focal)
-    return lambda t, depth, args: depth_velocity(depth, *args[1], centre, focal)
+# The vector fields below split each system into what depends on the image data alone, computed for every
+# RK4 stage at once before the integration (`_stage_coefficients`), and the little that depends on the state,
+# written out component by component and stacked once at the end: XLA then fuses a stage into one loop over
+# the three components, where the vectorised form (stacks, 6×3 products, slices) costs a kernel per
+# operation and per stage, thousands of times per curve. (A state of three separate scalars is worse again:
+# XLA gives each scalar its own fusion, recomputing the shared terms in each.)
+
+
+def _specular_coefficients(m, m_dot, scene_point, centre, focal):
+    """The state-independent parts of the block-scaled corrected system `M ẋ = b` (see `specular_system`): with
+    `M = [S A ; Nᵀ]` and `b = [S (B x + φ) ; 0]`, `MᵀM = G₀ + N Nᵀ` and `Mᵀb = K x + k`; returns `(G₀, K, k, P)`
+    flattened, 24 numbers."""
+    A, B, phi = paper_system(m, m_dot, centre, focal)
+    _, ray_dot = camera_ray(m, m_dot, focal)
+    scale = jnp.concatenate([jnp.broadcast_to(safe_norm(ray_dot), (3,)), 1.0 / safe_norm(A[3:5])])
+    scaled = A * scale[:, None]
+    gram = scaled.T @ scaled
+    K = scaled.T @ (B * scale[:, None])
+    k = scaled.T @ (phi * scale)
+    return jnp.concatenate([gram.ravel(), K.ravel(), k, scene_point])
+
+
+def _depth_coefficients(m, m_dot, scene_point, centre, focal):
+    """`(Vr, V̇r, P)`, 9 numbers: what `depth_velocity` needs besides the depth."""
+    ray, ray_dot = camera_ray(m, m_dot, focal)
+    return jnp.concatenate([ray, ray_dot, scene_point])
+
+
+def _paper_coefficients(m, m_dot, scene_point, centre, focal):
+    """`(A⁺B, A⁺φ)`, 12 numbers: the paper's step [12] is the linear field `ẋ = A⁺B x + A⁺φ`."""
+    del scene_point
+    A, B, phi = paper_system(m, m_dot, centre, focal)
+    pinv = jnp.linalg.pinv(A)
+    return jnp.concatenate([(pinv @ B).ravel(), pinv @ phi])
+
+
+_COEFFICIENTS = {
+    "specular": _specular_coefficients,
+    "depth": _depth_coefficients,
+    "paper": _paper_coefficients,
+}
+
+
+def _stage_coefficients(method, data, centre, focal, steps):
+    """The coefficients of `method` at every RK4 stage time, `(n - 1, 2 steps + 1, k)`: `rk4`'s `inputs`."""
+    m, m_dot, scene_points = data.at_stages(steps)
+    shape = m.shape[:2]
+    flat = lambda a: a.reshape(-1, a.shape[-1])
+    field = jax.vmap(_COEFFICIENTS[method], in_axes=(0, 0, 0, None, None))
+    coefficients = field(flat(m), flat(m_dot), flat(scene_points), centre, focal)
+    return coefficients.reshape(*shape, -1)
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _unit(a):
+    norm = safe_sqrt(_dot(a, a))
+    inverse = 1 / jnp.where(norm > 0, norm, 1.0)
+    return tuple(ai * inverse for ai in a)
+
+
+def _bisector(x, scene_point, centre):
+    """`bisector` on triples of scalars."""
+    to_scene = _unit(tuple(p - xi for p, xi in zip(scene_point, x, strict=True)))
+    to_centre = _unit(tuple(c - xi for c, xi in zip(centre, x, strict=True)))
+    return _unit(tuple(a + b for a, b in zip(to_scene, to_centre, strict=True)))
+
+
+def _specular_field(centre):
+    def field(t, x, args):
+        u, x = args[1], (x[0], x[1], x[2])
+        gram0, K, k, p = u[0:9], u[9:18], u[18:21], u[21:24]
+        normal = _bisector(x, (p[0], p[1], p[2]), centre)
+        gram = [[gram0[3 * i + j] + normal[i] * normal[j] for j in range(3)] for i in range(3)]
+        rhs = [K[3 * i] * x[0] + K[3 * i + 1] * x[1] + K[3 * i + 2] * x[2] + k[i] for i in range(3)]
+        # The closed-form 3×3 solve of `specular_velocity` (adjugate; the Gram matrix is symmetric).
+        c0, c1, c2 = ([gram[i][j] for i in range(3)] for j in range(3))
+        cross = lambda a, b: (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+        a0, a1, a2 = cross(c1, c2), cross(c2, c0), cross(c0, c1)
+        det = _dot(c0, a0)
+        inverse = 1 / jnp.where(det != 0, det, 1.0)
+        return jnp.stack([_dot(a0, rhs) * inverse, _dot(a1, rhs) * inverse, _dot(a2, rhs) * inverse])
+
+    return field
+
+
+def _depth_field(centre):
+    def field(t, depth, args):
+        u, depth = args[1], depth[0]
+        ray, ray_dot, p = (u[0], u[1], u[2]), (u[3], u[4], u[5]), (u[6], u[7], u[8])
+        x = tuple(c + depth * r for c, r in zip(centre, ray, strict=True))
+        normal = _bisector(x, p, centre)
+        cosine = _dot(normal, ray)
+        small = tiny(cosine)
+        safe = jnp.where(jnp.abs(cosine) > small, cosine, small)
+        return (-depth * _dot(normal, ray_dot) / safe)[None]
+
+    return field
+
+
+def _paper_field(centre):
+    def field(t, x, args):
+        u = args[1]
+        return jnp.stack(
+            [u[3 * i] * x[0] + u[3 * i + 1] * x[1] + u[3 * i + 2] * x[2] + u[9 + i] for i in range(3)]
+        )
+
+    return field
+
+
+_FIELDS = {"specular": _specular_field, "depth": _depth_field, "paper": _paper_field}
 
 
 def _integrate(method, data: _Samples, x0_aligned, centre, focal, *, steps, checkpoint):
     """Mirror points (camera-aligned frame) at the samples, starting from `x0_aligned` at the first sample."""
-    field = _vector_field(method, centre, focal)
-    options = {"steps": steps, "checkpoint": checkpoint, "inputs": data.at_stages(steps)}
+    field = _FIELDS[method](tuple(centre[k] for k in range(3)))
+    options = {
+        "steps": steps,
+        "checkpoint": checkpoint,
+        "inputs": _stage_coefficients(method, data, centre, focal, steps),
+    }
     if method == "depth":
         ray0, _ = camera_ray(data.m[0], data.m_dot[0], focal)
         depth0 = jnp.dot(x0_aligned - centre, ray0)
-        depths = rk4(field, depth0, data.taus, **options)
+        # A state of shape (1,), not (): see the note above `_specular_coefficients`.
+        depths = rk4(field, depth0[None], data.taus, **options)
         rays = jax.vmap(lambda m, md: camera_ray(m, md, focal)[0])(data.m, data.m_dot)
-        return centre[None, :] + depths[:, None] * rays
+        return centre[None, :] + depths * rays
     return rk4(field, x0_aligned, data.taus, **options)
+
+
+def _singular_values(a: Float[Array, "n k 3"]) -> Float[Array, "n 3"]:
+    """The singular values of a batch of `k × 3` matrices, descending, by one-sided Jacobi: column rotations
+    that orthogonalise the three columns, whose norms are then the singular values. Elementwise over the
+    batch (XLA fuses it into a few loops), where a batched LAPACK SVD costs a library call per matrix; as
+    accurate as LAPACK (error a few ulps of the largest singular value, so an exact rank deficiency shows as
+    ~1e-16 relative, unlike the eigenvalues of `AᵀA`, ~1e-8)."""
+    columns = [a[:, :, j] for j in range(3)]
+
+    def rotate(columns, p, q):
+        u, v = columns[p], columns[q]
+        alpha, beta, gamma = jnp.sum(u * u, axis=1), jnp.sum(v * v, axis=1), jnp.sum(u * v, axis=1)
+        # Rotate only where the pair is not yet orthogonal to working precision.
+        rotate = jnp.abs(gamma) > 1e-300 + jnp.finfo(a.dtype).eps * jnp.sqrt(alpha * beta)
+        zeta = (beta - alpha) / (2 * jnp.where(rotate, gamma, 1.0))
+        t = jnp.where(zeta >= 0, 1.0, -1.0) / (jnp.abs(zeta) + jnp.sqrt(1 + zeta * zeta))
+        c = jnp.where(rotate, 1 / jnp.sqrt(1 + t * t), 1.0)
+        s = jnp.where(rotate, c * t, 0.0)
+        columns = list(columns)
+        columns[p], columns[q] = c[:, None] * u - s[:, None] * v, s[:, None] * u + c[:, None] * v
+        return columns
+
+    # Quadratic convergence: six sweeps reach working precision for three columns with room to spare.
+    for _ in range(6):
+        for p, q in ((0, 1), (0, 2), (1, 2)):
+            columns = rotate(columns, p, q)
+    norms = jnp.stack([safe_norm(c) for c in columns], axis=1)
+    return -jnp.sort(-norms, axis=1)
 
 
 def _diagnostics(method, data: _Samples, points, centre, focal, rank_rtol):
@@ -328,13 +468,12 @@ def _diagnostics(method, data: _Samples, points, centre, focal, rank_rtol):
             matrix = paper_system(m, m_dot, centre, focal)[0]
         else:
             matrix = specular_system(x, m, m_dot, scene_point, centre, focal)[0]
-        sv = jnp.linalg.svd(matrix, compute_uv=False)
         ray, _ = camera_ray(m, m_dot, focal)
         cosine = jnp.dot(bisector(x, scene_point, centre), ray)
-        return sv, cosine
+        return matrix, cosine
 
-    sv, cosine = jax.vmap(at)(data.m, data.m_dot, data.scene_points, jax.lax.stop_gradient(points))
-    sv = jax.lax.stop_gradient(sv)
+    matrices, cosine = jax.vmap(at)(data.m, data.m_dot, data.scene_points, jax.lax.stop_gradient(points))
+    sv = _singular_values(jax.lax.stop_gradient(matrices))
     rank = jnp.sum(sv > rank_rtol * sv[:, :1], axis=1)
     smallest = sv[:, -1]
     condition = jnp.where(smallest > 0, sv[:, 0] / jnp.where(smallest > 0, smallest, 1.0), jnp.inf)
