@@ -20,6 +20,20 @@ def best_time(fn: Callable[[], object], *, repeats: int = 5, min_seconds: float 
     return best
 
 
+def timed(fn: Callable[[], object], *, repeats: int = 5) -> tuple[float, float, float]:
+    """`(first, best, worst)` wall times of `fn()` in seconds: the first call (compilation included) and the
+    best and worst of `repeats` further calls. `first - best` is about the compile time."""
+    start = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - start)
+    return first, min(times), max(times)
+
+
 def print_table(rows: list[tuple[str, float]], *, reference: str) -> None:
     """Print `name  seconds  ratio-to-reference` for each row; `reference` names the naive row."""
     ref = dict(rows)[reference]

@@ -2,7 +2,14 @@
 
 The reference solves the same problem one point at a time, as one would without JAX: the same grid search
 for a starting point (vectorised over the grid with numpy) and `scipy.optimize.fsolve` on the same residual.
-It is timed on a sample of points and extrapolated to all of them.
+It is timed on a sample of points (evenly spread over the set) and extrapolated linearly to all of them
+(per-point cost times the number of points; the per-point solves are independent).
+
+It also measures the machine's double-precision peak with a `jnp.dot` of two 1024 × 1024 matrices, and
+counts the useful floating-point work of the projection: the guess search's matrix product and cosine per
+point and grid ray, plus, per Newton step taken, one residual with its 3 × 3 Jacobian (their flop count by
+XLA's cost analysis of `jm.reflection_residual` and its `jax.jacfwd`, per point). It prints the time that
+work would take at the peak, and how far the projection is from it.
 
     python -m benchmarks.forward_projection [--quick]
 """
@@ -19,7 +26,7 @@ import numpy as np  # noqa: E402
 from scipy.optimize import fsolve  # noqa: E402
 
 import jaxmirror as jm  # noqa: E402
-from benchmarks._timing import best_time, print_table  # noqa: E402
+from benchmarks._timing import print_table, timed  # noqa: E402
 
 
 def scipy_reference(camera, mirror, scene_points, grid: int):
@@ -82,23 +89,52 @@ def main(argv=None):
     scene_j = jnp.asarray(scene)
 
     run = lambda: jm.forward_project(camera, mirror, scene_j, grid=grid)
-    t_jax = best_time(run, repeats=3 if args.quick else 5)
+    first, t_jax, t_worst = timed(run, repeats=3 if args.quick else 5)
     projection = run()
 
+    # Every `step`-th point, so that the sample spans the set.
+    step = n // sample
     start = time.perf_counter()
-    reference = scipy_reference(camera, mirror, scene[:sample], grid)
+    reference = scipy_reference(camera, mirror, scene[::step][:sample], grid)
     t_scipy = (time.perf_counter() - start) / sample * n
 
     ok = np.asarray(projection.ok)
-    diff = np.abs(reference - np.asarray(projection.mirror_points[:sample]))[ok[:sample]].max()
+    diff = np.abs(reference - np.asarray(projection.mirror_points[::step][:sample]))[
+        ok[::step][:sample]
+    ].max()
     print(
-        f"{n} scene points, off-axis ellipsoid rig; {ok.sum()} found, max Newton steps "
-        f"{int(projection.steps.max())}; jax vs scipy mirror points agree to {diff:.1e} m on the sample"
+        f"{n} scene points, off-axis ellipsoid rig; {ok.sum()} found, Newton steps mean "
+        f"{float(projection.steps.mean()):.2f} max {int(projection.steps.max())}; jax vs scipy mirror points "
+        f"agree to {diff:.1e} m on the sample"
     )
-    print(f"scipy: {sample} points timed, extrapolated to {n}")
+    print(f"scipy: {sample} points timed (every {step}th), extrapolated to {n}")
+    print(
+        f"forward_project: first call {first:.2f} s (compilation {first - t_jax:.2f} s), runs {t_jax:.3f}-{t_worst:.3f} s"
+    )
     print_table(
         [(f"scipy fsolve per point (x{n})", t_scipy), ("jaxmirror.forward_project (jit, vmap)", t_jax)],
         reference=f"scipy fsolve per point (x{n})",
+    )
+
+    # The machine's peak, and the useful work.
+    a = jnp.asarray(rng.normal(size=(1024, 1024)))
+    dot = jax.jit(jnp.dot)
+    _, t_dot, _ = timed(lambda: dot(a, a), repeats=5)
+    peak = 2 * 1024**3 / t_dot
+    x, p = projection.mirror_points[0], scene_j[0]
+    residual = lambda x, p: jm.reflection_residual(mirror, x, p, camera.centre)
+    with_jacobian = jax.jit(lambda x, p: (residual(x, p), jax.jacfwd(residual)(x, p)))
+    newton_step = with_jacobian.lower(x, p).compile().cost_analysis()["flops"]
+    rays = grid * grid
+    # Guess search: a (t, 3) x (3, 2g) product (2 flops per multiply-add) and about 8 flops per cosine.
+    guess = n * rays * (2 * 3 * 2 + 8)
+    flops = guess + float(projection.steps.sum()) * newton_step
+    at_peak = flops / peak
+    print(
+        f"\npeak (jnp.dot 1024x1024 f64): {peak / 1e9:.1f} GFLOP/s; useful work {flops / 1e9:.2f} GFLOP "
+        f"(guess search {guess / 1e9:.2f}, {newton_step:.0f} flops per Newton step and point); at peak "
+        f"{at_peak * 1e3:.1f} ms; forward_project {t_jax * 1e3:.0f} ms = {t_jax / at_peak:.1f}x the time at peak "
+        f"({flops / t_jax / 1e9:.2f} GFLOP/s)"
     )
 
 

@@ -3,7 +3,7 @@
 `python -m benchmarks.recovery [--quick]`. One side of the rig's square seen in the off-axis ellipsoid
 (`jaxmirror.rigs`), sampled at 1000 image points with the exact flow. The toolkit integrates the corrected
 (specular) system and its scalar depth form with fixed-step RK4 (`recover_curve`, jitted; timed after
-compilation, diagnostics off). The reference is scipy's adaptive RK45 (`rtol=1e-10`) on the same 6×3
+compilation, with diagnostics off and on). The reference is scipy's adaptive RK45 (`rtol=1e-10`) on the same 6×3
 least-squares ODE written in numpy, with the sampled data read by scipy cubic splines, output at the same τ.
 Then 1000 curves at once with `vmap` against the per-curve JAX loop and the per-curve scipy time.
 """
@@ -18,7 +18,7 @@ import scipy.integrate
 import scipy.interpolate
 
 import jaxmirror as jm
-from benchmarks._timing import best_time, print_table
+from benchmarks._timing import best_time, print_table, timed
 from jaxmirror import rigs
 
 
@@ -80,46 +80,58 @@ def main(argv=None):
     m, flow, scene, truth = side.image_points, side.image_flow, side.scene_points, side.mirror_points
     x0 = truth[0]
 
-    def recover(method, scene, x0):
+    def recover(method, scene, x0, diagnostics=False):
         out = jm.recover_curve(
-            camera, taus, m, scene, x0, method=method, image_flow=flow, pixels=False, diagnostics=False
+            camera, taus, m, scene, x0, method=method, image_flow=flow, pixels=False, diagnostics=diagnostics
         )
-        return out.mirror_points
+        return out.mirror_points if not diagnostics else (out.mirror_points, out.singular_values)
 
     one = {
-        method: eqx.filter_jit(lambda s, x, method=method: recover(method, s, x))
+        (method, diagnostics): eqx.filter_jit(lambda s, x, m=method, d=diagnostics: recover(m, s, x, d))
         for method in ("specular", "depth")
+        for diagnostics in (False, True)
     }
     error = lambda x: float(
         np.max(np.linalg.norm(np.asarray(x) - truth, axis=1) / np.linalg.norm(truth, axis=1))
     )
 
     rows = []
-    scipy_seconds = best_time(lambda: scipy_recover(camera, taus, m, flow, scene, x0)[0], repeats=2)
+    scipy_seconds = best_time(lambda: scipy_recover(camera, taus, m, flow, scene, x0)[0], repeats=3)
     scipy_points, nfev = scipy_recover(camera, taus, m, flow, scene, x0)
     rows.append((f"scipy solve_ivp RK45, 1 curve x {n}", scipy_seconds))
-    for method, fn in one.items():
-        rows.append((f"jax RK4 {method}, 1 curve x {n}", best_time(lambda fn=fn: fn(scene, x0))))
+    compile_lines = []
+    for (method, diagnostics), fn in one.items():
+        first, best, worst = timed(lambda fn=fn: fn(scene, x0), repeats=20)
+        label = f"jax RK4 {method}, diagnostics {'on' if diagnostics else 'off'}, 1 curve x {n}"
+        rows.append((label, best))
+        compile_lines.append(
+            f"  {label}: compile+first {first:.2f} s, runs {best * 1e3:.2f}-{worst * 1e3:.2f} ms"
+        )
     print(
         f"one curve of {n} samples (max relative error: scipy {error(scipy_points):.1e} with {nfev} RHS calls,"
-        f" specular {error(one['specular'](scene, x0)):.1e}, depth {error(one['depth'](scene, x0)):.1e})"
+        f" specular {error(one['specular', False](scene, x0)):.1e}, depth {error(one['depth', False](scene, x0)):.1e})"
     )
+    print("\n".join(compile_lines))
     print_table(rows, reference=rows[0][0])
 
     # A batch: the scene points slid along their reflected rays (same mirror points), starts perturbed.
     scales = jnp.linspace(0.5, 2.0, batch)
     scenes = truth[None] + scales[:, None, None] * (scene - truth)[None]
     starts = x0[None] + 1e-4 * jnp.sin(jnp.arange(batch, dtype=float))[:, None] * x0[None]
-    batched = eqx.filter_jit(jax.vmap(one["specular"]))
+    specular = one["specular", False]
+    batched = eqx.filter_jit(jax.vmap(specular))
     sample = max(1, batch // 20)
     some = list(zip(scenes[:sample], starts[:sample], strict=True))
-    loop_seconds = best_time(lambda: [one["specular"](s, x) for s, x in some], repeats=2) * batch / sample
+    loop_seconds = best_time(lambda: [specular(s, x) for s, x in some], repeats=2) * batch / sample
+    first, vmap_best, vmap_worst = timed(lambda: batched(scenes, starts), repeats=3)
     rows = [
         (f"scipy solve_ivp, {batch} curves (extrapolated)", scipy_seconds * batch),
         (f"jax RK4 specular, loop of {batch} (extrapolated)", loop_seconds),
-        (f"jax RK4 specular, vmap over {batch}", best_time(lambda: batched(scenes, starts), repeats=2)),
+        (f"jax RK4 specular, vmap over {batch}", vmap_best),
     ]
-    print(f"\n{batch} curves of {n} samples")
+    print(
+        f"\n{batch} curves of {n} samples (vmap: compile+first {first:.2f} s, runs {vmap_best:.3f}-{vmap_worst:.3f} s)"
+    )
     print_table(rows, reference=rows[0][0])
 
 
