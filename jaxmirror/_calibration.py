@@ -22,7 +22,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from ._camera import Camera
 from ._conic_fit import FitResult
 from ._mirrors import Conic
-from ._misc import CentredFrame, check_points, safe_sqrt
+from ._misc import CentredFrame, check_points, safe_sqrt, tiny
 from ._reflection import forward_project
 
 _LEVENBERG_MARQUARDT = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
@@ -108,6 +108,63 @@ def _inverse_normal_matrix(jacobian: Float[ArrayLike, "m p"]) -> tuple[Float[Arr
     covariance = jnp.where(jnp.all(positive), covariance, jnp.inf)
     condition = jnp.where(s[-1] > 0, s[0] / jnp.where(s[-1] > 0, s[-1], 1.0), jnp.inf)
     return covariance, condition
+
+
+def _levenberg_marquardt(residuals, u0, args, *, rtol, atol, max_steps):
+    """Levenberg–Marquardt (Marquardt's diagonal damping) on `residuals(u, *args)`, written out: one
+    forward-mode pass gives the residuals and their Jacobian together at each step (`p` tangents of one
+    `forward_project`), where `optx.least_squares` linearises the residuals and materialises the Jacobian
+    again inside its linear solves (several passes per step). Termination is optimistix's Cauchy test on the
+    step and on the cost (`atol + rtol |·|`, max norm). The solution carries implicit derivatives with respect
+    to `args` (forward and reverse mode) through the optimality condition `Jᵀr = 0`, as optimistix's
+    `ImplicitAdjoint` gives them. Returns the solution, an `optx.RESULTS` and the steps taken."""
+
+    def value_and_jacobian(u, args):
+        jacobian, r = jax.jacfwd(lambda v: (residuals(v, *args),) * 2, has_aux=True)(u)
+        return r, jacobian
+
+    def solve(args):
+        args = jax.lax.stop_gradient(args)
+        r, jacobian = value_and_jacobian(u0, args)
+        p = u0.shape[0]
+
+        def step(state):
+            u, r, jacobian, damping, k, converged = state
+            gram = jacobian.T @ jacobian
+            lhs = gram + damping * jnp.diag(jnp.diagonal(gram)) + tiny(gram) * jnp.eye(p)
+            delta = -jnp.linalg.solve(lhs, jacobian.T @ r)
+            u_new = u + delta
+            r_new, jacobian_new = value_and_jacobian(u_new, args)
+            cost, cost_new = 0.5 * jnp.sum(r * r), 0.5 * jnp.sum(r_new * r_new)
+            better = jnp.isfinite(cost_new) & (cost_new <= cost)
+            small_step = jnp.max(jnp.abs(delta) / (atol + rtol * jnp.abs(u_new))) < 1
+            small_change = jnp.abs(cost - cost_new) < atol + rtol * cost
+            keep = lambda new, old: jnp.where(better, new, old)
+            return (
+                keep(u_new, u),
+                keep(r_new, r),
+                keep(jacobian_new, jacobian),
+                jnp.where(better, jnp.maximum(damping / 3, 1e-12), damping * 4),
+                k + 1,
+                better & small_step & small_change,
+            )
+
+        keep_going = lambda state: ~state[5] & (state[4] < max_steps)
+        init = (u0, r, jacobian, jnp.asarray(1e-3, u0.dtype), jnp.asarray(0), jnp.asarray(False))
+        u, _, _, _, k, converged = jax.lax.while_loop(keep_going, step, init)
+        return u, k, converged
+
+    u, k, converged = solve(args)
+
+    def optimality(u):
+        return jax.grad(lambda v: 0.5 * jnp.sum(residuals(v, *args) ** 2))(u)
+
+    def tangent_solve(linear, b):
+        return jnp.linalg.solve(jax.jacfwd(linear)(b), b)
+
+    u = jax.lax.custom_root(optimality, jax.lax.stop_gradient(u), lambda _, x: x, tangent_solve)
+    result = optx.RESULTS.where(converged, optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached)
+    return u, result, k
 
 
 class Calibration(eqx.Module):
@@ -239,15 +296,28 @@ def calibrate_conic(
 
     reprojection_residuals.defjvp(reprojection_jvp, symbolic_zeros=True)
 
-    solution = optx.least_squares(
-        lambda u, args: reprojection_residuals(u, *args, context),
-        solver,
-        scaling.from_physical(theta0),
-        args=(image_points, scene_points),
-        max_steps=max_steps,
-        throw=False,
-    )
-    theta = scaling.to_physical(solution.value)
+    u0 = scaling.from_physical(theta0)
+    if type(solver) is optx.LevenbergMarquardt and solver.norm is optx.max_norm:
+        residuals = lambda u, observed, scene: raw(u, observed, scene, context)[0]
+        value, solver_result, num_steps = _levenberg_marquardt(
+            residuals,
+            u0,
+            (image_points, scene_points),
+            rtol=solver.rtol,
+            atol=solver.atol,
+            max_steps=max_steps,
+        )
+    else:
+        solution = optx.least_squares(
+            lambda u, args: reprojection_residuals(u, *args, context),
+            solver,
+            u0,
+            args=(image_points, scene_points),
+            max_steps=max_steps,
+            throw=False,
+        )
+        value, solver_result, num_steps = solution.value, solution.result, solution.stats["num_steps"]
+    theta = scaling.to_physical(value)
     # The fit's statistics carry no derivatives: differentiating them would differentiate forward_project
     # twice, which only a user of the estimate's own derivatives (they are exact) would pay for.
     jacobian, predicted, visible = _jacobian(
@@ -259,7 +329,7 @@ def calibrate_conic(
     covariance = covariance * jnp.sum(r * r) / dof
     abc = jnp.abs(theta[:3])
     relative_sd = jnp.sqrt(jnp.diagonal(covariance)[:3]) / jnp.where(abc > 0, abc, 1.0)
-    result = FitResult.promote(solution.result)
+    result = FitResult.promote(solver_result)
     result = FitResult.where(condition <= max_condition, result, FitResult.rank_deficient)
     result = FitResult.where(
         jnp.all(visible) | (result != FitResult.successful), result, FitResult.not_visible
@@ -282,7 +352,7 @@ def calibrate_conic(
         visible,
         relative_sd,
         result,
-        solution.stats["num_steps"],
+        num_steps,
     )
     if throw:
         calibration = result.error_if(calibration, result != FitResult.successful)
