@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 from scipy.optimize import least_squares  # noqa: E402
 
 import jaxmirror as jm  # noqa: E402
-from benchmarks._timing import best_time, print_table  # noqa: E402
+from benchmarks._timing import best_time, print_table, timed  # noqa: E402
 from benchmarks.forward_projection import scipy_reference  # noqa: E402
 
 
@@ -62,7 +62,7 @@ def main(argv=None):
     init = jm.Conic(mirror.A * 1.05, mirror.B * 1.01, mirror.C * 0.99)
 
     run = lambda: jm.calibrate_conic(camera, observed, scene, init=init, grid=grid, throw=False)
-    t_jax = best_time(run, repeats=3 if args.quick else 5)
+    first, t_jax, t_jax_worst = timed(run, repeats=3 if args.quick else 7)
     calibration = run()
 
     scene_np = np.asarray(scene)
@@ -74,9 +74,8 @@ def main(argv=None):
     project = jax.jit(lambda abc: jm.forward_project(camera, jm.Conic(*abc), scene, grid=grid).mirror_points)
     jitted = lambda abc: np.asarray(project(jnp.asarray(abc)))
     jitted(np.asarray(calibration.parameters))  # compile
-    start = time.perf_counter()
     fit_jitted = scipy_calibration(camera, observed, scene, init, jitted, grid)
-    t_jitted = time.perf_counter() - start
+    t_jitted = best_time(lambda: scipy_calibration(camera, observed, scene, init, jitted, grid), repeats=3)
 
     truth = np.array([float(mirror.A), float(mirror.B), float(mirror.C)])
     theta = np.asarray(calibration.parameters)
@@ -90,6 +89,11 @@ def main(argv=None):
             f"scipy ({label}): status {fit.status}, {fit.nfev} evaluations, max |Δθ/θ| vs jaxmirror "
             f"{np.max(np.abs(fit.x / theta - 1)):.1e}"
         )
+    print(
+        f"calibrate_conic: first call {first:.2f} s (compilation {first - t_jax:.2f} s), runs "
+        f"{t_jax * 1e3:.1f}-{t_jax_worst * 1e3:.1f} ms; {t_jitted / t_jax:.1f}x scipy least_squares on the "
+        "jitted projection"
+    )
     reference = "scipy least_squares, per-point fsolve"
     print_table(
         [
