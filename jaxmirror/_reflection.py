@@ -158,9 +158,9 @@ def _initial_guesses(table: _GuessTable, scene_points: Float[Array, "n 3"]) -> F
         along = products[:, :g] - offset[None]
         dist2 = products[:, g:] + squares[None] + jnp.sum(points**2, axis=1, keepdims=True)
         cosine = jnp.where(table.hit[None], along * jax.lax.rsqrt(jnp.maximum(dist2, tiny(dist2))), -jnp.inf)
-        # max, then the first index attaining it: much faster on CPU than argmax's variadic reduction.
-        first = jnp.where(cosine == jnp.max(cosine, axis=1, keepdims=True), jnp.arange(g)[None], g - 1)
-        return jnp.min(first, axis=1)
+        # (On a tile, argmax beats main's per-point "max, then the first index attaining it": 105 ms against
+        # 229 ms for 10⁵ points on 2 cores, same indices.)
+        return jnp.argmax(cosine, axis=1)
 
     n = scene_points.shape[0]
     tile = min(n, _GUESS_TILE)
