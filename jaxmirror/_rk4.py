@@ -7,7 +7,6 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 from jaxtyping import ArrayLike, Float, PyTree
 
-
 # Intervals per iteration of the integration loop: unrolling shares the loop's per-iteration cost.
 _UNROLL = 1
 
@@ -17,7 +16,12 @@ def _axpy(a, x, y):
 
 
 def rk4_step(
-    vector_field: Callable, t: ArrayLike, y: PyTree, h: ArrayLike, args: PyTree, stage_args: tuple | None = None
+    vector_field: Callable,
+    t: ArrayLike,
+    y: PyTree,
+    h: ArrayLike,
+    args: PyTree,
+    stage_args: tuple | None = None,
 ) -> PyTree:
     """One classical RK4 step of `dy/dt = vector_field(t, y, args)`.
 
@@ -97,9 +101,7 @@ def rk4(
         def body(i, y):
             stages = None
             if u is not None:
-                stages = tuple(
-                    (args, jtu.tree_map(lambda a, j=j: a[2 * i + j], u)) for j in range(3)
-                )
+                stages = tuple((args, jtu.tree_map(lambda a, j=j: a[2 * i + j], u)) for j in range(3))
             return rk4_step(vector_field, t_start + i * h, y, h, args, stages)
 
         # A single step is called directly: a loop of one iteration still costs a loop's overhead.
@@ -114,4 +116,3 @@ def rk4(
 
     _, ys = jax.lax.scan(scan_body, y0, ((ts[:-1], ts[1:]), inputs), unroll=_UNROLL)
     return jtu.tree_map(lambda first, rest: jnp.concatenate([first[None], rest], axis=0), y0, ys)
-

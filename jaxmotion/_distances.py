@@ -42,12 +42,13 @@ from typing import Literal, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jax.sharding import Mesh
 from jaxtyping import Array, Float, Int
 
 from ._alignment import Alignment, safe_atan2
-from ._misc import safe_sqrt
+from ._misc import is_traced, safe_sqrt
 from ._momentum import Momentum
 from ._sharding import device_count, map_row_blocks, row_blocks, unblock_rows
 
@@ -119,6 +120,41 @@ def _as_positions(name: str, x) -> Array:
     return x
 
 
+def check_weights(name: str, weights) -> None:
+    """`ValueError` naming `name` unless concrete `weights` are finite, non-negative and not all zero
+    (a zero total divides every distance by zero: an all-NaN matrix). `None` and traced weights pass:
+    `_setup` checks those with `eqx.error_if`."""
+    if weights is None or is_traced(weights):
+        return
+    w = np.asarray(weights)
+    if not np.all(np.isfinite(w)):
+        raise ValueError(f"{name} must be finite, got {w}")
+    if np.any(w < 0):
+        raise ValueError(f"{name} must be non-negative, got {w}")
+    if not np.sum(w) > 0:
+        raise ValueError(f"{name} must not all be zero (they sum to {np.sum(w)}), got {w}")
+
+
+def _traced_weights(name: str, w: Array) -> Array:
+    """`w` with `check_weights`'s tests as `eqx.error_if`s, for weights known only at run time."""
+    w = eqx.error_if(w, ~jnp.all(jnp.isfinite(w)), f"{name} must be finite")
+    w = eqx.error_if(w, jnp.any(w < 0), f"{name} must be non-negative")
+    return eqx.error_if(w, ~(jnp.sum(w) > 0), f"{name} must not all be zero")
+
+
+def _checks_weights(fn):
+    """Run `check_weights` on the `joint_weights` and `frame_weights` of a jitted entry point before it
+    traces them, so that concrete weights give a `ValueError` rather than a run-time error."""
+
+    @functools.wraps(fn)
+    def checked(*args, **kwargs):
+        for name in ("joint_weights", "frame_weights"):
+            check_weights(name, kwargs.get(name))
+        return fn(*args, **kwargs)
+
+    return checked
+
+
 def _tile_sizes(tile, rows: int, cols: int) -> tuple[int, int]:
     r, c = (tile, tile) if isinstance(tile, int) else tuple(tile)
     if not (isinstance(r, int) and isinstance(c, int) and r > 0 and c > 0):
@@ -159,14 +195,34 @@ def _diagonal_sums(m: Array, k: int, u: Array | None) -> Array:
         span *= 2
 
 
-def _prepare(positions: Array, count: int, halo: int, k: int, w: _Weights, y0: Array, dt) -> _Clip:
-    """Pad a clip so that its windows `-halo .. count + halo - 1` exist, and compute its tile operands."""
+def _finite_frames(positions: Array) -> tuple[Array, Array]:
+    """Which frames hold only finite coordinates, and the clip with the others replaced by the finite
+    frames' mean pose (a stand-in, so that no NaN or infinity enters the sums shared by every pair: the
+    height offset, the tiles' origins). Windows holding a stand-in frame are then invalid (`_prepare`).
+
+    The replacement is a `where`, so no gradient flows to (or from) the replaced coordinates."""
+    finite = jnp.all(jnp.isfinite(positions), axis=(1, 2))
+    kept = jnp.where(finite[:, None, None], positions, 0)
+    stand_in = jnp.sum(kept, axis=0) / jnp.maximum(jnp.sum(finite), 1)
+    return finite, jnp.where(finite[:, None, None], positions, stand_in[None])
+
+
+def _prepare(
+    positions: Array, count: int, halo: int, k: int, w: _Weights, y0: Array, dt, finite: Array | None = None
+) -> _Clip:
+    """Pad a clip so that its windows `-halo .. count + halo - 1` exist, and compute its tile operands.
+
+    `finite` (per frame, from `_finite_frames`) marks the windows holding a non-finite frame invalid, as the
+    padding is: their pairs are `+inf`."""
     frames = positions.shape[0]
     n = frames - k + 1
     padded = jnp.pad(positions, ((halo, count + halo - n), (0, 0), (0, 0)), mode="edge")
     windows = count + 2 * halo
     index = jnp.arange(windows) - halo
     valid = (index >= 0) & (index < n)
+    if finite is not None:
+        whole = _window_sum(finite.astype(jnp.int32), k, None) == k  # (n,): every frame of the window finite
+        valid &= jnp.pad(whole, (halo, count + halo - n), constant_values=False)
     v = w.joints.astype(padded.dtype)
     u = jnp.full((k,), 1 / k, padded.dtype) if w.frames is None else w.frames.astype(padded.dtype)
     v_total, u_total = jnp.sum(v), jnp.sum(u)
@@ -256,15 +312,20 @@ def _tile(
     cos_term, sin_term, height, frame_a, frame_b = (
         _materialised(gate, cross, a, b) if want_alignment else cross(a, b)
     )
-    d = _combine(a.spread, b.spread, cos_term, sin_term, height)
+    # Pairs with a window that holds a non-finite frame (or padding): +inf, and no motion (NaN).
+    valid = a.valid[:, None] & b.valid[None, :]
+    d = jnp.where(valid, _combine(a.spread, b.spread, cos_term, sin_term, height), jnp.inf)
     if not want_alignment:
         return d, None
     (local_a, origin_a), (local_b, origin_b) = frame_a, frame_b
     at_a = ((local_a[:, 0:1], local_a[:, 1:2]), origin_a.astype(dt))
     at_b = ((local_b[None, :, 0], local_b[None, :, 1]), origin_b.astype(dt))
     theta, c, s = _rotation(cos_term, sin_term)
-    alignment = Alignment(theta, *_shift(c, s, at_a, at_b))
-    return (d, alignment, _shift(c, -s, at_b, at_a)) if want_inverse else (d, alignment)
+    unknown = lambda x: jnp.where(valid, x, jnp.nan)
+    alignment = Alignment(unknown(theta), *map(unknown, _shift(c, s, at_a, at_b)))
+    if not want_inverse:
+        return d, alignment
+    return d, alignment, tuple(map(unknown, _shift(c, -s, at_b, at_a)))
 
 
 def _rotation(cos_term, sin_term):
@@ -478,13 +539,19 @@ def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense:
             raise ValueError(f"{name} has {x.shape[0]} frames, fewer than window={k}")
     na, nb = a.shape[0] - k + 1, b.shape[0] - k + 1
     precision = jnp.result_type(a.dtype, b.dtype)
-    a, b = a.astype(precision), b.astype(precision)
+    # Non-finite frames are replaced (and their windows marked invalid) before anything sums over frames.
+    finite_a, a = _finite_frames(a.astype(precision))
+    finite_b, b = _finite_frames(b.astype(precision)) if b_given else (finite_a, a)
     v = jnp.full((joints,), 1 / joints, precision) if joint_weights is None else jnp.asarray(joint_weights)
     if v.shape != (joints,):
         raise ValueError(f"joint_weights must have shape ({joints},), got {v.shape}")
     u = None if frame_weights is None else jnp.asarray(frame_weights)
     if u is not None and u.shape != (k,):
         raise ValueError(f"frame_weights must have shape (window,) = ({k},), got {u.shape}")
+    if joint_weights is not None:
+        v = _traced_weights("joint_weights", v)
+    if u is not None:
+        u = _traced_weights("frame_weights", u)
     w = _Weights(v, u)
     y0 = lax.stop_gradient(
         (jnp.sum(a[..., 1] @ v) + jnp.sum(b[..., 1] @ v)) / ((a.shape[0] + b.shape[0]) * jnp.sum(v))
@@ -498,11 +565,15 @@ def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense:
         # Candidate tiles must not overlap (a column would be found twice), so both clips are padded; the
         # one-window halo feeds the local-minimum test.
         halo, per_device, col_count = 1, rows * -(-na // (rows * devices)), cols * -(-nb // cols)
-    clip_a = _prepare(a, devices * per_device, halo, k, w, y0, dt)
+    clip_a = _prepare(a, devices * per_device, halo, k, w, y0, dt, finite_a)
     if b_given:
-        clip_b = _prepare(b, col_count, halo, k, w, y0, dt)
+        clip_b = _prepare(b, col_count, halo, k, w, y0, dt, finite_b)
     else:
-        clip_b = clip_a if col_count == devices * per_device else _prepare(a, col_count, halo, k, w, y0, dt)
+        clip_b = (
+            clip_a
+            if col_count == devices * per_device
+            else _prepare(a, col_count, halo, k, w, y0, dt, finite_a)
+        )
     length = per_device + 2 * halo
     blocked = clip_a._replace(
         **{name: row_blocks(getattr(clip_a, name), devices, per_device, length) for name in _WINDOW_FIELDS},
@@ -527,6 +598,7 @@ def _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense:
     )
 
 
+@_checks_weights
 @eqx.filter_jit
 def point_cloud_distance(
     # Joint and coordinate axes unbound (`_`): the body checks them with errors that name the parameter.
@@ -557,7 +629,8 @@ def point_cloud_distance(
     - `window`: `k`, the frames per window.
     - `joint_weights`: `v`, a weight per joint (default `1/joints`).
     - `frame_weights`: `u`, a weight per window frame (default `1/k`). With both defaults the weights sum to
-        one and `D` is the mean squared distance in m².
+        one and `D` is the mean squared distance in m². Weights must be finite and non-negative, not all
+        zero: `ValueError` naming the parameter for concrete weights, `eqx.error_if` for traced ones.
     - `return_alignment`: also return every pair's minimising floor motion of B's window onto A's.
     - `tile`: output rows and columns computed at a time (int, or a pair); memory is O(tile²) beyond the
         output itself. Tiles are made equal and no larger than this; around 500 to 600 rows keep a tile's
@@ -572,6 +645,11 @@ def point_cloud_distance(
 
     `D`, of shape `(frames_a - k + 1, frames_b - k + 1)`; with `return_alignment`, `(D, Alignment)` whose
     fields have that shape too.
+
+    A frame holding a NaN or infinite coordinate is confined to the pairs whose windows hold it: there `D`
+    is `+inf` (never a local minimum, never below a threshold, so never a transition) and the alignment NaN
+    (there is no motion); every other entry, and its gradient, is what it would be without that frame.
+    No error is raised, since a value-dependent error would stop a whole database for one bad frame.
     """
     s = _setup(a, b, window, joint_weights, frame_weights, dtype, tile, mesh, dense=True)
     kernel = functools.partial(
@@ -588,6 +666,7 @@ def point_cloud_distance(
     return (d, alignment) if return_alignment else d
 
 
+@_checks_weights
 @eqx.filter_jit
 def point_cloud_candidates(
     a: Float[Array, "frames_a joints 3"],
@@ -621,7 +700,9 @@ def point_cloud_candidates(
 
     **Returns:**
 
-    A `Candidates` with `(frames_a - k + 1, per_row)` fields, sorted by distance in each row.
+    A `Candidates` with `(frames_a - k + 1, per_row)` fields, sorted by distance in each row. Pairs whose
+    windows hold a non-finite coordinate are `+inf` in `D` (see `point_cloud_distance`), so never candidates;
+    the other rows' candidates are unaffected.
     """
     if not isinstance(per_row, int) or per_row < 1:
         raise ValueError(f"per_row must be a positive int, got {per_row!r}")
@@ -651,18 +732,27 @@ def point_cloud_candidates(
 
 def _momentum_rows(pa, la, theta, pb, lb, *, dt):
     """Both distances for a block of rows, component by component: each output entry is formed once, in one
-    fused pass, without materialising B's (rotated) vectors per pair."""
+    fused pass, without materialising B's (rotated) vectors per pair.
+
+    A pair with a non-finite input (either momentum, or its `theta`) is NaN, and only that pair: inputs are
+    zeroed there before the arithmetic (the double `where`), so gradients at the other pairs stay finite."""
     pa, la, pb, lb = (x.astype(dt) for x in (pa, la, pb, lb))
+    known = jnp.ones((pa.shape[0], pb.shape[0]), bool)
     if theta is not None:
         theta = theta.astype(dt)
+        known = jnp.isfinite(theta)
+        theta = jnp.where(known, theta, 0)
         c, s = jnp.cos(theta), jnp.sin(theta)
 
     def distance(x, y):
+        finite_x, finite_y = jnp.all(jnp.isfinite(x), axis=1), jnp.all(jnp.isfinite(y), axis=1)
+        x, y = jnp.where(finite_x[:, None], x, 0), jnp.where(finite_y[:, None], y, 0)
         (xx, xy, xz), (yx, yy, yz) = (x[:, d : d + 1] for d in range(3)), (y[None, :, d] for d in range(3))
         if theta is not None:
             yx, yz = c * yx + s * yz, c * yz - s * yx
         # The difference is formed before squaring: no cancellation between |x|² and |y|² near a match.
-        return safe_sqrt((xx - yx) ** 2 + (xy - yy) ** 2 + (xz - yz) ** 2)
+        d = safe_sqrt((xx - yx) ** 2 + (xy - yy) ** 2 + (xz - yz) ** 2)
+        return jnp.where(known & finite_x[:, None] & finite_y[None, :], d, jnp.nan)
 
     return distance(pa, pb), distance(la, lb)
 
@@ -696,7 +786,9 @@ def momentum_distance(
 
     **Returns:**
 
-    `(linear, angular)`, each `(frames_a, frames_b)` without alignment and `(n, m)` with it.
+    `(linear, angular)`, each `(frames_a, frames_b)` without alignment and `(n, m)` with it. An entry whose
+    momenta (or alignment) hold a NaN or infinity is NaN, never 0, and that entry alone: the other entries
+    and their gradients are unaffected. `transition_database` reads such entries as never a transition.
     """
     dt = _working_dtype(dtype)
     pa, pb, la, lb = (jnp.asarray(x) for x in (a.linear, b.linear, a.angular, b.angular))
