@@ -49,6 +49,16 @@ from ._momentum import momentum as momentum
 from ._motion import Motion as Motion
 from ._motion import Skeleton as Skeleton
 from ._path import follow_path as follow_path
+from ._path_search import EdgeTrajectories as EdgeTrajectories
+from ._path_search import PathFollowing as PathFollowing
+from ._path_search import TurningLimits as TurningLimits
+from ._path_search import WalkSearch as WalkSearch
+from ._path_search import branch_and_bound_walk as branch_and_bound_walk
+from ._path_search import edge_trajectories as edge_trajectories
+from ._path_search import place_on_path as place_on_path
+from ._path_search import search_walk as search_walk
+from ._path_search import turning_limits as turning_limits
+from ._path_search import walk_error as walk_error
 from ._rotations import axis_rotation as axis_rotation
 from ._rotations import euler_to_matrix as euler_to_matrix
 from ._rotations import matrix_to_euler as matrix_to_euler
