@@ -15,7 +15,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._camera import Camera
 from ._flow import savitzky_golay
-from ._misc import safe_norm, safe_sqrt, tiny
+from ._misc import check_shape, safe_norm, safe_sqrt, tiny
 from ._reflection import bisector
 from ._rk4 import rk4
 
@@ -303,11 +303,6 @@ class Recovery(eqx.Module):
     method: str = eqx.field(static=True)
 
 
-def _check(name: str, x, shape: tuple) -> None:
-    if x.shape != shape:
-        raise ValueError(f"recover_curve: `{name}` must have shape {shape}, got {x.shape}")
-
-
 def _metric_data(camera, taus, image_points, scene_points, image_flow, *, pixels, flow_window, flow_order):
     """Image data in metric units and scene points in the camera-aligned frame; the flow estimated if absent."""
     if image_flow is None:
@@ -593,12 +588,12 @@ def recover_curve(
     image_points = jnp.asarray(image_points, dtype=float)
     scene_points = jnp.asarray(scene_points, dtype=float)
     x0 = jnp.asarray(x0, dtype=float)
-    _check("image_points", image_points, (n, 2))
-    _check("scene_points", scene_points, (n, 3))
-    _check("x0", x0, (3,))
+    check_shape("recover_curve: `image_points`", image_points, (n, 2))
+    check_shape("recover_curve: `scene_points`", scene_points, (n, 3))
+    check_shape("recover_curve: `x0`", x0, (3,))
     if image_flow is not None:
         image_flow = jnp.asarray(image_flow, dtype=float)
-        _check("image_flow", image_flow, (n, 2))
+        check_shape("recover_curve: `image_flow`", image_flow, (n, 2))
     taus = eqx.error_if(
         taus,
         ~jnp.all(jnp.isfinite(taus)) | ~jnp.all(jnp.diff(taus) > 0),

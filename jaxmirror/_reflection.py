@@ -364,6 +364,12 @@ def _implicit(camera, mirror, scene_point, root, converged):
     return jax.lax.custom_root(guarded, root, lambda _, x0: x0, _tangent_solve)
 
 
+# The camera's ray meets the mirror first at x when its first hit lies within this fraction of the distance.
+_FIRST_HIT_RTOL = 1e-7
+# A ray leaving x towards the scene point starts this far along (in units of the segment) so as not to hit x.
+_LEAVING_T_MIN = 1e-9
+
+
 def _classify(camera, mirror, x, scene_point, converged):
     """The status of a converged reflection point: visible from the camera and lit by the scene point?"""
     camera, mirror, x, scene_point = jax.lax.stop_gradient((camera, mirror, x, scene_point))
@@ -372,8 +378,8 @@ def _classify(camera, mirror, x, scene_point, converged):
     distance = safe_norm(x - c)
     # The camera sees x first along its ray, and nothing of the mirror lies between x and the scene point.
     t_cam, hit_cam = mirror.intersect(c, unit(x - c))
-    unoccluded = hit_cam & (jnp.abs(t_cam - distance) <= 1e-7 * distance)
-    t_out, hit_out = mirror.intersect(x, scene_point - x, t_min=1e-9)
+    unoccluded = hit_cam & (jnp.abs(t_cam - distance) <= _FIRST_HIT_RTOL * distance)
+    t_out, hit_out = mirror.intersect(x, scene_point - x, t_min=_LEAVING_T_MIN)
     unshadowed = ~hit_out | (t_out >= 1.0)
     same_side = jnp.dot(n, scene_point - x) * jnp.dot(n, c - x) > 0
     visible = mirror.on_sheet(x) & (camera.depth(x) > 0) & unoccluded & unshadowed & same_side
