@@ -19,6 +19,7 @@ an edge from a state is a rigid motion of that table, a cumulative arc length an
 path.
 """
 
+import operator
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -321,30 +322,6 @@ class _Graph(eqx.Module):
         self.width = max([o.size for o in self.out] + [1])
 
 
-def _flatten(state: _State) -> dict:
-    """The state's arrays by name (the transform's three fields apart), for the search's numpy rows."""
-    t = state.transform
-    return dict(
-        theta=t.theta,
-        x0=t.x0,
-        z0=t.z0,
-        last=state.last,
-        arc=state.arc,
-        error=state.error,
-        frames=state.frames,
-    )
-
-
-def _unflatten(rows: dict) -> _State:
-    return _State(
-        transform=Alignment(rows["theta"], rows["x0"], rows["z0"]),
-        last=rows["last"],
-        arc=rows["arc"],
-        error=rows["error"],
-        frames=rows["frames"],
-    )
-
-
 def _search(graph: _Graph, tables, path, node, state, horizon, max_expansions, batch) -> WalkSearch:
     """Depth-first branch and bound from one state (a batch of one) over walks of `horizon` more frames."""
     length = float(path.length)
@@ -352,10 +329,10 @@ def _search(graph: _Graph, tables, path, node, state, horizon, max_expansions, b
     # rows still to expand, the top expanded next. The jitted scorer always sees `size` rows (one compile).
     size = batch * graph.width
     capacity = 1 + max_expansions * graph.width
-    flat = _flatten(state)
-    fields = {f: np.zeros((capacity, *np.shape(v)[1:]), v.dtype) for f, v in flat.items()}
-    for f, rows in fields.items():
-        rows[0] = np.asarray(flat[f])[0]
+    # The row store is a `_State` of numpy buffers, `capacity` rows each; the start is row 0.
+    store = jax.tree.map(lambda v: np.zeros((capacity, *np.shape(v)[1:]), np.asarray(v).dtype), state)
+    for buffer, v in zip(jax.tree.leaves(store), jax.tree.leaves(state), strict=True):
+        buffer[0] = np.asarray(v)[0]
     at, parent, via = np.zeros(capacity, np.int64), np.full(capacity, -1), np.full(capacity, -1)
     at[0], top, stack = node, 1, [0]
     best_error, best_row, expansions = np.inf, -1, 0
@@ -363,7 +340,7 @@ def _search(graph: _Graph, tables, path, node, state, horizon, max_expansions, b
         popped = []
         while stack and len(popped) < batch:
             r = stack.pop()
-            if fields["error"][r] < best_error:  # the bound: its extensions cannot do better
+            if store.error[r] < best_error:  # the bound: its extensions cannot do better
                 popped.append(r)
         if not popped:
             break
@@ -378,16 +355,16 @@ def _search(graph: _Graph, tables, path, node, state, horizon, max_expansions, b
         child = _extend(
             tables,
             path,
-            _unflatten({f: v[rows] for f, v in fields.items()}),
+            jax.tree.map(operator.itemgetter(rows), store),
             np.concatenate([edges, np.zeros(size - n, np.int64)]),
             horizon,
         )
         new = np.arange(top, top + n)
-        for f, v in _flatten(child).items():
-            fields[f][new] = np.asarray(v)[:n]
+        for buffer, v in zip(jax.tree.leaves(store), jax.tree.leaves(child), strict=True):
+            buffer[new] = np.asarray(v)[:n]
         at[new], parent[new], via[new], top = graph.dst[edges], parents, edges, top + n
-        error = fields["error"][new]
-        complete = (fields["frames"][new] >= horizon) | (fields["arc"][new] >= length)
+        error = store.error[new]
+        complete = (store.frames[new] >= horizon) | (store.arc[new] >= length)
         if np.any(complete):
             c = np.flatnonzero(complete)[np.argmin(error[complete])]
             if error[c] < best_error:
@@ -409,7 +386,7 @@ def _search(graph: _Graph, tables, path, node, state, horizon, max_expansions, b
         edges=np.asarray(edges[::-1], dtype=np.int64),
         error=best_error,
         expansions=expansions,
-        optimal=not any(fields["error"][r] < best_error for r in stack),
+        optimal=not any(store.error[r] < best_error for r in stack),
     )
 
 
