@@ -1,3 +1,5 @@
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -24,18 +26,20 @@ def kovar_distance(p, q, w):
     return np.sqrt(w @ np.sum((p - qr - shift * np.array([1, 0, 1])) ** 2, axis=1))
 
 
-def synthetic_problem(seed, relevant_joints, relevant_frames, joints=6, frames=90):
+def synthetic_problem(seed, relevant_joints, relevant_frames, joints=6, frames=90, cells=None):
     """Random poses whose transition cost is Kovar's distance on some joints and window frames only.
 
     The other joints and frames, and the momentum distances, are noise unrelated to the cost, so the best
-    metric puts all its weight on the relevant joints and frames and none on momentum.
+    metric puts all its weight on the relevant joints and frames and none on momentum. `cells`, a
+    `(WINDOW, joints)` weight, replaces the relevant joints and frames (a cost of any per-joint, per-frame
+    weight).
     """
     rng = np.random.default_rng(seed)
     positions = rng.normal(size=(frames, joints, 3)) * np.array([0.3, 0.1, 0.3])
     start = np.arange(frames - WINDOW + 1)
     w_true = np.zeros((WINDOW, joints))
     w_true[np.ix_(relevant_frames, relevant_joints)] = 1.0
-    w_true = w_true.reshape(-1)
+    w_true = (w_true if cells is None else np.asarray(cells, float)).reshape(-1)
     windows = [positions[s : s + WINDOW].reshape(-1, 3) for s in start]
     valid = np.abs(start[:, None] - start[None, :]) > WINDOW
     source, target = np.nonzero(valid)
@@ -573,3 +577,182 @@ def test_several_densities_average_their_losses():
     single = [cost(d) for d in (0.1, 0.4)]
     assert abs(single[0] - single[1]) > 1e-5  # the densities select differently
     assert cost((0.1, 0.4)) == pytest.approx(np.mean(single), rel=1e-12)
+
+
+def low_rank_as_cells(cells):
+    """The rank-`window` weights whose components are the rows of a full per-joint, per-frame weight.
+
+    Component `r` puts frame weight 1 on frame `r` (logits `-inf` elsewhere: an exact zero) and the joint
+    weights of row `r`; its share is the row's sum. So `cell_weights` is `cells / cells.sum()` exactly.
+    """
+    cells = np.asarray(cells, float)
+    window, joints = cells.shape
+    one_hot = np.where(np.eye(window, dtype=bool), 0.0, -np.inf)
+    with np.errstate(divide="ignore"):
+        rows = np.log(cells)
+    return fitting.MetricWeights(
+        joint_logits=jnp.asarray(rows[0]),
+        frame_logits=jnp.asarray(one_hot[0]),
+        momentum_logits=jnp.full(2, -jnp.inf),
+        momentum_scale=jnp.ones(2),
+        rank_logits=jnp.asarray(np.log(cells.sum(axis=1))),
+        rank_frame_logits=jnp.asarray(one_hot[1:]),
+        rank_joint_logits=jnp.asarray(rows[1:]),
+    )
+
+
+def dense_database(problem, valid):
+    n = valid.shape[0]
+    return jaxmotion.TransitionDatabase(
+        point_cloud=jnp.zeros((n, n)),
+        linear=jnp.zeros((n, n)),
+        angular=jnp.zeros((n, n)),
+        alignment=jaxmotion.Alignment(*(jnp.zeros((n, n)),) * 3),
+        clip=jnp.zeros(n, int),
+        start=problem.start,
+        clip_frames=(problem.positions.shape[0],),
+        window=WINDOW,
+    )
+
+
+def test_low_rank_and_full_cell_weights_match_kovar_and_each_other():
+    problem, valid, _ = synthetic_problem(6, [0, 1], [0, 1], frames=24)
+    rng = np.random.default_rng(9)
+    joints = problem.positions.shape[1]
+    source, target = np.asarray(problem.source), np.asarray(problem.target)
+    positions, start = np.asarray(problem.positions), np.asarray(problem.start)
+    database = dense_database(problem, valid)
+    # A random full weight with a switched-off joint (joint 5) and a switched-off cell.
+    cells = rng.uniform(0.1, 1.0, size=(WINDOW, joints))
+    cells[:, 5] = 0.0
+    cells[2, 1] = 0.0
+    with np.errstate(divide="ignore"):
+        full = fitting.MetricWeights(
+            joint_logits=jnp.zeros(joints),
+            frame_logits=jnp.zeros(WINDOW),
+            momentum_logits=jnp.full(2, -jnp.inf),
+            momentum_scale=jnp.ones(2),
+            cell_logits=jnp.asarray(np.log(cells)),
+        )
+    low = low_rank_as_cells(cells)
+    assert low.rank == WINDOW and full.rank == WINDOW
+    np.testing.assert_allclose(low.cell_weights, cells / cells.sum(), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(full.cell_weights, cells / cells.sum(), rtol=1e-12, atol=1e-15)
+    # Rank = window reproduces the full weight, at the candidates and in the all-pairs kernel.
+    at_pairs = np.asarray(fitting.metric_distance(full, problem))
+    np.testing.assert_allclose(fitting.metric_distance(low, problem), at_pairs, rtol=1e-10, atol=1e-12)
+    dense_full = np.asarray(fitting.metric_matrix(full, problem.positions, database))
+    dense_low = np.asarray(fitting.metric_matrix(low, problem.positions, database))
+    # sqrt of the round-off of a zero distance (the diagonal) is about 1e-8.
+    np.testing.assert_allclose(dense_low, dense_full, rtol=1e-10, atol=1e-7)
+    np.testing.assert_allclose(dense_full[source, target], at_pairs, atol=1e-9)
+    # Both against Kovar's distance written out in numpy with that weight per point.
+    for c in rng.choice(source.size, 10, replace=False):
+        a, b = (positions[start[x] : start[x] + WINDOW].reshape(-1, 3) for x in (source[c], target[c]))
+        assert at_pairs[c] == pytest.approx(kovar_distance(a, b, cells.reshape(-1)), rel=1e-9, abs=1e-9)
+    # A random rank-2 weight: the pair form against numpy Kovar, the all-pairs kernel against the pair form.
+    rank2 = fitting.MetricWeights(
+        joint_logits=jnp.asarray(rng.normal(size=joints)),
+        frame_logits=jnp.asarray(rng.normal(size=WINDOW)),
+        momentum_logits=jnp.log(jnp.array([0.5, 0.25])),
+        momentum_scale=jnp.ones(2),
+        rank_logits=jnp.asarray(rng.normal(size=2)),
+        rank_frame_logits=jnp.asarray(rng.normal(size=(1, WINDOW))),
+        rank_joint_logits=jnp.asarray(rng.normal(size=(1, joints))),
+    )
+    softmax = lambda x: np.exp(x) / np.exp(x).sum()
+    share = softmax(np.asarray(rank2.rank_logits))
+    w = share[0] * np.outer(softmax(np.asarray(rank2.frame_logits)), softmax(np.asarray(rank2.joint_logits)))
+    w += share[1] * np.outer(
+        softmax(np.asarray(rank2.rank_frame_logits[0])), softmax(np.asarray(rank2.rank_joint_logits[0]))
+    )
+    ours = np.asarray(fitting.metric_distance(rank2, problem))
+    momentum = 0.5 * np.asarray(problem.linear) + 0.25 * np.asarray(problem.angular)
+    for c in rng.choice(source.size, 10, replace=False):
+        a, b = (positions[start[x] : start[x] + WINDOW].reshape(-1, 3) for x in (source[c], target[c]))
+        assert ours[c] == pytest.approx(kovar_distance(a, b, w.reshape(-1)) + momentum[c], rel=1e-9)
+    database = eqx.tree_at(
+        lambda d: d.linear, database, jnp.zeros_like(database.linear).at[source, target].set(problem.linear)
+    )
+    database = eqx.tree_at(
+        lambda d: d.angular,
+        database,
+        jnp.zeros_like(database.angular).at[source, target].set(problem.angular),
+    )
+    dense = np.asarray(fitting.metric_matrix(rank2, problem.positions, database))
+    np.testing.assert_allclose(dense[source, target], ours, atol=1e-9)
+    # uniform_weights' low-rank and full starts are the uniform (separable) metric.
+    base = fitting.uniform_weights(joints, WINDOW)
+    for other in (
+        fitting.uniform_weights(joints, WINDOW, rank=3),
+        fitting.uniform_weights(joints, WINDOW, cells=True),
+    ):
+        np.testing.assert_allclose(other.cell_weights, base.cell_weights, rtol=1e-12)
+    with pytest.raises(ValueError, match="rank - 1 components"):
+        extra = dict(rank_frame_logits=jnp.zeros((2, WINDOW)), rank_joint_logits=jnp.zeros((2, joints)))
+        dataclasses.replace(rank2, **extra)
+    with pytest.raises(ValueError, match="cells"):
+        fitting.uniform_weights(joints, WINDOW, rank=2, cells=True)
+
+
+def test_low_rank_and_full_gradients_match_finite_differences():
+    problem = small_problem()
+    rng = np.random.default_rng(11)
+    base = fitting.uniform_weights(6, WINDOW, momentum=0.3, rank=2)
+    low = eqx.tree_at(
+        lambda w: (w.joint_logits, w.rank_logits, w.rank_frame_logits, w.rank_joint_logits),
+        base,
+        tuple(
+            jnp.asarray(rng.normal(size=x.shape) * 0.5)
+            for x in (base.joint_logits, base.rank_logits, base.rank_frame_logits, base.rank_joint_logits)
+        ),
+    )
+    full = fitting.uniform_weights(6, WINDOW, momentum=0.3, cells=True)
+    full = eqx.tree_at(lambda w: w.cell_logits, full, jnp.asarray(rng.normal(size=(WINDOW, 6)) * 0.5))
+    loss = jax.jit(lambda w: fitting.expected_transition_cost(w, problem, temperature=0.1, density=0.4))
+    eps = 1e-5
+    for weights, fields in (
+        (low, ("rank_logits", "rank_frame_logits", "rank_joint_logits")),
+        (full, ("cell_logits",)),
+    ):
+        grad = jax.jit(jax.grad(loss))(weights)
+        for field in fields:
+            x = np.asarray(getattr(weights, field))
+            numeric = np.zeros(x.shape)
+            for k in np.ndindex(x.shape):
+                e = np.zeros_like(x)
+                e[k] = eps
+                up, down = (
+                    eqx.tree_at(lambda w, f=field: getattr(w, f), weights, jnp.asarray(x + sign * e))
+                    for sign in (1, -1)
+                )
+                numeric[k] = (float(loss(up)) - float(loss(down))) / (2 * eps)
+            assert np.any(np.abs(numeric) > 1e-6), field
+            np.testing.assert_allclose(getattr(grad, field), numeric, rtol=1e-5, atol=1e-9)
+    with pytest.raises(ValueError, match="rank"):
+        fitting.fit_metric_weights(
+            problem, fitting.uniform_weights(6, WINDOW), key=jax.random.key(0), fit=("rank",)
+        )
+
+
+def test_a_non_separable_cost_is_fitted_better_by_low_rank_and_full_weights():
+    """Cost = Kovar's distance on joints 0, 1 at frame 0 and joints 2, 3 at frame 3: a rank-2 weight that no
+    separable one can give. With the same steps, the rank-2 and the full weights reach a lower loss than the
+    separable one, and the rank-2 weight puts its mass on the true cells."""
+    cells = np.zeros((WINDOW, 6))
+    cells[0, :2] = cells[3, 2:4] = 1.0
+    problem, _, _ = synthetic_problem(12, [], [], frames=60, cells=cells)
+    fit = dict(steps=150, learning_rate=0.1, temperature=0.05, density=0.3, key=jax.random.key(1))
+    losses = {}
+    for name, start, groups in (
+        ("separable", fitting.uniform_weights(6, WINDOW), ("joints", "frames")),
+        ("rank 2", fitting.uniform_weights(6, WINDOW, rank=2), ("joints", "frames", "rank")),
+        ("full", fitting.uniform_weights(6, WINDOW, cells=True), ("cells",)),
+    ):
+        result = fitting.fit_metric_weights(problem, start, fit=groups, **fit)
+        losses[name] = float(result.final_loss)
+        if name == "rank 2":
+            on_true = float(jnp.sum(jnp.where(cells > 0, result.weights.cell_weights, 0.0)))
+    assert losses["rank 2"] < 0.9 * losses["separable"], losses
+    assert losses["full"] < 0.9 * losses["separable"], losses
+    assert on_true > 0.8, on_true

@@ -39,6 +39,17 @@ class MetricWeights(eqx.Module):
     (velocities turn with the floor motion but do not move with it). `u` is uniform over the differences and
     `velocity_joint_weights` over the joints; `velocity_weight = exp(velocity_logit) * velocity_scale`.
 
+    The point cloud's weight of joint `j` at window frame `f` (`cell_weights`, `(window, joints)`, summing to
+    one) is by default separable, `frame_weights[f] joint_weights[j]` (rank one). Two richer options:
+
+    - low rank (`rank_logits` and the two `rank_*_logits`): `Σ_r π_r a_r[f] b_r[j]`, with `π =
+        softmax(rank_logits)` over `rank` components, component 0 the separable `(frame_weights,
+        joint_weights)` and components `1 .. rank-1` softmaxes of the rows of `rank_frame_logits` and
+        `rank_joint_logits`. Every component is separable, so the all-pairs kernel stays O(N² (J + k)) per
+        component (`metric_matrix`).
+    - full (`cell_logits`, `(window, joints)`): a softmax over all cells, no structure (`joint_logits` and
+        `frame_logits` are then unused). The all-pairs kernel treats it as `window` separable components.
+
     **Fields:**
 
     - `joint_logits`: `(joints,)`.
@@ -49,6 +60,10 @@ class MetricWeights(eqx.Module):
     - `velocity_joint_logits`: `(joints,)`, or `None` (default) for the point cloud's joint weights.
     - `velocity_scale`: scalar positive, not fitted (s² per frame², converts the velocities' squared
         distances to the point cloud's units).
+    - `rank_logits`: `(rank,)` logits of the low-rank components' shares, or `None` (default: rank one).
+    - `rank_frame_logits`, `rank_joint_logits`: `(rank - 1, window)` and `(rank - 1, joints)`, the
+        components beyond the separable one (both given with `rank_logits`, or all three `None`).
+    - `cell_logits`: `(window, joints)`, the full per-joint, per-frame weight, or `None` (default).
     """
 
     joint_logits: Float[Array, " joints"]
@@ -58,8 +73,32 @@ class MetricWeights(eqx.Module):
     velocity_logit: Float[Array, ""] = eqx.field(default_factory=_off)
     velocity_joint_logits: Float[Array, " joints"] | None = None
     velocity_scale: Float[Array, ""] = eqx.field(default_factory=_one)
+    rank_logits: Float[Array, " rank"] | None = None
+    rank_frame_logits: Float[Array, "extra window"] | None = None
+    rank_joint_logits: Float[Array, "extra joints"] | None = None
+    cell_logits: Float[Array, "window joints"] | None = None
 
     def __check_init__(self):
+        window, joints = self.frame_logits.shape[0], self.joint_logits.shape[0]
+        low_rank = (self.rank_logits, self.rank_frame_logits, self.rank_joint_logits)
+        if any(x is None for x in low_rank) and not all(x is None for x in low_rank):
+            raise ValueError("rank_logits, rank_frame_logits and rank_joint_logits go together (all or none)")
+        if self.rank_logits is not None:
+            rank = self.rank_logits.shape[0] if self.rank_logits.ndim == 1 else -1
+            if rank < 1:
+                raise ValueError(
+                    f"rank_logits must be a non-empty vector, got shape {self.rank_logits.shape}"
+                )
+            for name, size in (("rank_frame_logits", window), ("rank_joint_logits", joints)):
+                if getattr(self, name).shape != (rank - 1, size):
+                    raise ValueError(
+                        f"{name} must have shape {(rank - 1, size)} (rank - 1 components), got "
+                        f"{getattr(self, name).shape}"
+                    )
+            if self.cell_logits is not None:
+                raise ValueError("give either the low-rank logits or cell_logits, not both")
+        if self.cell_logits is not None and self.cell_logits.shape != (window, joints):
+            raise ValueError(f"cell_logits must have shape {(window, joints)}, got {self.cell_logits.shape}")
         if self.joint_logits.ndim != 1 or self.frame_logits.ndim != 1:
             raise ValueError("joint_logits and frame_logits must be vectors")
         if self.momentum_logits.shape != (2,) or self.momentum_scale.shape != (2,):
@@ -97,6 +136,33 @@ class MetricWeights(eqx.Module):
     def momentum_weights(self) -> Float[Array, "2"]:
         return jnp.exp(self.momentum_logits) * jax.lax.stop_gradient(self.momentum_scale)
 
+    @property
+    def rank(self) -> int:
+        """Separable components of `cell_weights` (the window for the full weight)."""
+        if self.cell_logits is not None:
+            return self.frame_logits.shape[0]
+        return 1 if self.rank_logits is None else self.rank_logits.shape[0]
+
+    @property
+    def components(self) -> tuple[Float[Array, "rank window"], Float[Array, "rank joints"]]:
+        """`(u, v)` with `cell_weights = Σ_r u[r] ⊗ v[r]` (the components' shares are folded into `u`)."""
+        if self.cell_logits is not None:
+            return jnp.eye(self.frame_logits.shape[0], dtype=self.cell_logits.dtype), self.cell_weights
+        u, v = self.frame_weights[None, :], self.joint_weights[None, :]
+        if self.rank_logits is None:
+            return u, v
+        u = jnp.concatenate([u, jax.nn.softmax(self.rank_frame_logits, axis=1)])
+        v = jnp.concatenate([v, jax.nn.softmax(self.rank_joint_logits, axis=1)])
+        return jax.nn.softmax(self.rank_logits)[:, None] * u, v
+
+    @property
+    def cell_weights(self) -> Float[Array, "window joints"]:
+        """The point cloud's weight of each joint at each window frame, `(window, joints)`, summing to one."""
+        if self.cell_logits is not None:
+            return jax.nn.softmax(self.cell_logits.reshape(-1)).reshape(self.cell_logits.shape)
+        u, v = self.components
+        return jnp.einsum("rf,rj->fj", u, v)
+
 
 def uniform_weights(
     joints: int,
@@ -107,6 +173,8 @@ def uniform_weights(
     active: Bool[Array, " joints"] | None = None,
     velocity: float | None = None,
     velocity_scale: float | Float[Array, ""] = 1.0,
+    rank: int = 1,
+    cells: bool = False,
 ) -> MetricWeights:
     """Kovar's metric: equal weights on every (active) joint and window frame.
 
@@ -119,11 +187,18 @@ def uniform_weights(
     - `velocity`: weight of the velocity term relative to `velocity_scale` (its joints then get their own
         logits, equal to the point cloud's); `None` switches it off.
     - `velocity_scale`: see `MetricWeights`.
+    - `rank`: components of the low-rank per-joint, per-frame weight (see `MetricWeights`); above one, the
+        extra components start uniform too (equal logits: a fit's starting noise tells them apart).
+    - `cells`: give the full per-joint, per-frame weight (`cell_logits`) instead (with `rank` one).
 
     **Returns:**
 
     A `MetricWeights`.
     """
+    if not isinstance(rank, int) or rank < 1:
+        raise ValueError(f"rank must be a positive int, got {rank!r}")
+    if cells and rank != 1:
+        raise ValueError(f"cells: the full weight has no rank to give, got rank={rank}")
     joint_logits = np.zeros(joints) if active is None else np.where(np.asarray(active), 0.0, -np.inf)
     level = -np.inf if momentum is None else np.log(momentum)
     # Strongly typed numpy-built leaves: every set of weights shares the compilations of the jitted functions.
@@ -135,6 +210,10 @@ def uniform_weights(
         velocity_logit=jnp.asarray(-np.inf if velocity is None else np.log(velocity), float),
         velocity_joint_logits=None if velocity is None else jnp.asarray(joint_logits, float),
         velocity_scale=jnp.asarray(velocity_scale, float),
+        rank_logits=None if rank == 1 else jnp.zeros(rank, float),
+        rank_frame_logits=None if rank == 1 else jnp.zeros((rank - 1, window), float),
+        rank_joint_logits=None if rank == 1 else jnp.asarray(np.tile(joint_logits, (rank - 1, 1)), float),
+        cell_logits=jnp.asarray(np.tile(joint_logits, (window, 1)), float) if cells else None,
     )
 
 
@@ -264,10 +343,10 @@ def _point_cloud(
     window's frames and joints, and each window centred on its weighted floor centroid, the best rotation
     about the vertical leaves `sum w (|p|² + |q|²)_xz + sum w (y_p - y_q)² - 2 sqrt(a² + b²)`, where
     `b = sum w (x_p x_q + z_p z_q)` and `a = sum w (x_p z_q - z_p x_q)`. Every sum is linear in `w`, so the
-    per-point products are computed once per fit and each step is a few matrix-vector products. The
-    velocity term (see `MetricWeights`) adds its own sums, uncentred, to `a`, `b` and the spread.
+    per-point products are computed once per fit and each step is a few matrix-vector products, whatever
+    the structure of `w` (`cell_weights`: separable, low rank or full). The velocity term (see `MetricWeights`) adds its own sums, uncentred, to `a`, `b` and the spread.
     """
-    w = (weights.frame_weights[:, None] * weights.joint_weights[None, :]).reshape(-1)
+    w = weights.cell_weights.reshape(-1)
     sums = moments.products @ w  # (n, 3)
     centroid = jnp.einsum("wpc,p->wc", moments.floor, w)
     ci, cj = centroid[problem.source], centroid[problem.target]
@@ -331,7 +410,7 @@ def metric_matrix(
             f"positions have {positions.shape[0]} frames, the database {sum(database.clip_frames)}"
         )
     level = weights.velocity_logit
-    if isinstance(level, jax.core.Tracer) or np.isfinite(np.asarray(level)):
+    if weights.rank > 1 or isinstance(level, jax.core.Tracer) or np.isfinite(np.asarray(level)):
         kernel = _gram_metric_matrix
     else:
         kernel = _metric_matrix
@@ -353,35 +432,42 @@ def _window_sum(gram: Float[Array, "t t"], start: Int[Array, " w"], weights: Flo
 def _gram_metric_matrix(weights, positions, start, linear, angular, window):
     """The metric between all windows, velocity term included, from frame-by-frame Gram matrices.
 
-    With window weights `w[f, j] = frame_weights[f] joint_weights[j]`, every sum of the closed form is
-    `Σ_f frame_weights[f] G[s_i + f, s_j + f]` for a frame-pair Gram matrix `G` over the joints (one matrix
-    product per term, `T² J`), then `window` shifted gathers (`N² k`): O(N² (J + k)), as the tiled kernel.
+    With window weights `w[f, j] = u[f] v[j]`, every sum of the closed form is `Σ_f u[f] G[s_i + f, s_j + f]`
+    for a frame-pair Gram matrix `G` over the joints weighted by `v` (one matrix product per term, `T² J`),
+    then `window` shifted gathers (`N² k`): O(N² (J + k)), as the tiled kernel. A weight of several separable
+    components (`MetricWeights.components`) sums the components' terms (all linear in `w`) before the
+    centroids' products are taken off: O(rank N² (J + k)).
     """
     # Floor coordinates relative to the mean keep the products (and so the cancellations) small.
     p = positions - (jnp.mean(positions, axis=(0, 1)) * jnp.array([1.0, 0.0, 1.0]))[None, None, :]
 
-    def moments(p, joint_weights, frame_weights, centred):
+    def moments(p, frame_weights, joint_weights, centred):
+        a = b = spread = cx = cz = 0.0
         x, y, z = p[..., 0], p[..., 1], p[..., 2]
-        wx, wy, wz = (joint_weights[None, :] * c for c in (x, y, z))
-        b = _window_sum(wx @ x.T + wz @ z.T, start, frame_weights)
-        a = _window_sum(wx @ z.T - wz @ x.T, start, frame_weights)
-        cross = _window_sum(wy @ y.T, start, frame_weights)
-        own = jnp.sum(wx * x + wy * y + wz * z, axis=1)
-        frames = start[:, None] + jnp.arange(frame_weights.shape[0])[None, :]
-        own = own[frames] @ frame_weights
-        spread = own[:, None] + own[None, :] - 2 * cross
+        # One separable component at a time: every sum is linear in the weight.
+        for u, v in zip(frame_weights, joint_weights, strict=True):
+            wx, wy, wz = (v[None, :] * c for c in (x, y, z))
+            b = b + _window_sum(wx @ x.T + wz @ z.T, start, u)
+            a = a + _window_sum(wx @ z.T - wz @ x.T, start, u)
+            cross = _window_sum(wy @ y.T, start, u)
+            own = jnp.sum(wx * x + wy * y + wz * z, axis=1)
+            frames = start[:, None] + jnp.arange(u.shape[0])[None, :]
+            own = own[frames] @ u
+            spread = spread + own[:, None] + own[None, :] - 2 * cross
+            if centred:
+                cx = cx + jnp.sum(wx, axis=1)[frames] @ u
+                cz = cz + jnp.sum(wz, axis=1)[frames] @ u
         if centred:
-            cx, cz = (jnp.sum(c, axis=1)[frames] @ frame_weights for c in (wx, wz))
             b = b - (cx[:, None] * cx[None, :] + cz[:, None] * cz[None, :])
             a = a - (cx[:, None] * cz[None, :] - cz[:, None] * cx[None, :])
             spread = spread - (cx**2 + cz**2)[:, None] - (cx**2 + cz**2)[None, :]
         return a, b, spread
 
-    a, b, spread = moments(p, weights.joint_weights, weights.frame_weights, True)
+    a, b, spread = moments(p, *weights.components, True)
     if window > 1:
         steps = jnp.concatenate([p[1:] - p[:-1], jnp.zeros_like(p[:1])])
-        uniform = jnp.full(window - 1, 1.0 / (window - 1), p.dtype)
-        va, vb, vs = moments(steps, weights.velocity_joint_weights, uniform, False)
+        uniform = jnp.full((1, window - 1), 1.0 / (window - 1), p.dtype)
+        va, vb, vs = moments(steps, uniform, weights.velocity_joint_weights[None, :], False)
         mu = weights.velocity_weight
         a, b, spread = a + mu * va, b + mu * vb, spread + mu * vs
     momentum = weights.momentum_weights

@@ -37,8 +37,11 @@ _GROUPS = {
     "frames": ("frame_logits",),
     "momentum": ("momentum_logits",),
     "velocity": ("velocity_logit", "velocity_joint_logits"),
+    "rank": ("rank_logits", "rank_frame_logits", "rank_joint_logits"),
+    "cells": ("cell_logits",),
 }
-_JOINT_SHAPED = ("joint_logits", "velocity_joint_logits")
+# Fields whose last axis is the joints: tied joints share their entries.
+_JOINT_SHAPED = ("joint_logits", "velocity_joint_logits", "rank_joint_logits", "cell_logits")
 
 
 @functools.partial(jax.jit, static_argnames=("temperature", "density", "steps", "learning_rate", "fit"))
@@ -50,7 +53,7 @@ def _fit(initial, problem, tie, key, noise, *, temperature, density, steps, lear
         if group in fit and field in present:
             logits = getattr(initial, field)
             step = noise * jax.random.normal(k, logits.shape, logits.dtype)
-            perturbed = logits + (tie @ step if field in _JOINT_SHAPED else step)
+            perturbed = logits + (step @ tie.T if field in _JOINT_SHAPED else step)
             initial = eqx.tree_at(
                 lambda w, f=field: getattr(w, f), initial, jnp.where(jnp.isfinite(logits), perturbed, logits)
             )
@@ -78,7 +81,7 @@ def _fit(initial, problem, tie, key, noise, *, temperature, density, steps, lear
         # Tied joints get the mean gradient of their group, so that their logits stay equal.
         tied = [f for f in _JOINT_SHAPED if f in present]
         grad = eqx.tree_at(
-            lambda w: [getattr(w, f) for f in tied], grad, [tie @ getattr(grad, f) for f in tied]
+            lambda w: [getattr(w, f) for f in tied], grad, [getattr(grad, f) @ tie.T for f in tied]
         )
         grad = mask(grad)
         # A zero gradient (frozen or switched-off entry) gives a zero Adam step, so -inf logits stay -inf.
@@ -121,7 +124,10 @@ def fit_metric_weights(
     - `temperature`, `density`: of `soft_transition_weights` (several densities: the mean of their losses).
     - `noise`: standard deviation of the starting perturbation of the logits.
     - `fit`: which groups to fit, among `"joints"`, `"frames"`, `"momentum"`, `"velocity"` (its level and,
-        where `initial` has them, its joint logits, tied as the point cloud's); the others stay at `initial`.
+        where `initial` has them, its joint logits, tied as the point cloud's), `"rank"` (the low-rank
+        components beyond the separable one, where `initial` has them: `uniform_weights(rank=...)`) and
+        `"cells"` (the full per-joint, per-frame weight, `uniform_weights(cells=True)`); the others stay at
+        `initial`. Naming `"rank"` or `"cells"` where `initial` lacks them is an error.
     - `joint_groups`: a group label per joint (default: every joint its own group). The initial logits of a
         group must be equal (all `-inf` for switched-off joints).
 
@@ -134,6 +140,9 @@ def fit_metric_weights(
         raise ValueError(f"fit must name some of {tuple(_GROUPS)}, got {fit}")
     if steps < 1:
         raise ValueError(f"steps must be positive, got {steps}")
+    lacking = {g for g in fit if g in ("rank", "cells") and getattr(initial, _GROUPS[g][0]) is None}
+    if lacking:
+        raise ValueError(f"fit names {sorted(lacking)}, which `initial` does not have (see uniform_weights)")
     joints = initial.joint_logits.shape[0]
     tie = _tie_matrix(joints if joint_groups is None else joint_groups, np.asarray(initial.joint_logits))
     # One compiled call, perturbation included: every fit of one problem shape and configuration shares it.
