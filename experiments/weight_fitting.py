@@ -18,10 +18,14 @@ weights. The report's hybrid is the uniform point cloud with the report's moment
 Two tests: CMU walks against held-out CMU walks (all 31 joints), and CMU against the Bandai walks, on the 19
 joints both skeletons share (mapped by anatomy, `CMU_TO_BANDAI`), refitted on CMU with only those joints.
 The fit's loss is the mean expected cost at the three densities the held-out comparison uses (`COUNTS`).
+Beyond the separable weight (joint weight times window-frame weight), `+ rank 2` fits a per-joint, per-frame
+weight of rank 2 (two separable components, `uniform_weights(rank=2)`), `+ cells` the full per-joint,
+per-frame weight, and `+ blend` the blend length with the metric (a choice among `BLENDS`, each candidate
+costed at every length; the held-out transitions of that metric are blended at its chosen length).
 Sizes: `--quick` fits on 2 CMU clips, tests on 1, and skips the Bandai test; the default fits on 6 CMU clips
-(tied weights with velocities, 120 Adam steps), tests on the other 4 and on 8 Bandai walks; `--full` adds
-the tied weights without velocities and the free (untied) variants, 200 steps, more candidates per window
-and all 16 Bandai walks.
+(tied weights with velocities, separable and rank 2, 120 Adam steps), tests on the other 4 and on 8 Bandai
+walks; `--full` adds the tied weights without velocities, the free (untied) variants, the full weight and
+the blend length, 200 steps, more candidates per window and all 16 Bandai walks.
 """
 
 import time
@@ -73,6 +77,28 @@ VELOCITY_SCALE, VELOCITY_START = float(WINDOW**2), 1.0
 # Width of the soft selection's softmins and threshold, in units of the mean candidate distance (0.03 was
 # tried: -15.1/-15.4/-22.6 % on CMU, -12.1/-9.8/-18.5 % on Bandai; no better at any count, worse at five of six).
 TEMPERATURE = 0.05
+# Components of the low-rank per-joint, per-frame weight (`+ rank 2`), and the blend lengths (frames, up to the
+# window) a fit of the blend length chooses among (`+ blend`, `--full`: each length recosts every candidate).
+RANK, BLENDS = 2, (4, 6, 8, 10)
+
+
+def variant_options(variant: str) -> dict:
+    """What a variant's name asks for: `tied`/`free` joints, `+ velocity`, `+ rank 2`, `+ cells`, `+ blend`."""
+    return dict(
+        velocity="velocity" in variant,
+        rank=RANK if f"rank {RANK}" in variant else 1,
+        cells="cells" in variant,
+        blend="blend" in variant,
+        tied=variant.startswith("tied"),
+    )
+
+
+def restrict(weights: fitting.MetricWeights, own: np.ndarray) -> fitting.MetricWeights:
+    """The weights on the joints `own` only (those of the other skeleton), every joint-shaped field cut."""
+    fields = [f for f in ("joint_logits", "velocity_joint_logits") if getattr(weights, f) is not None]
+    fields += [f for f in ("rank_joint_logits", "cell_logits") if getattr(weights, f) is not None]
+    cut = [getattr(weights, f)[..., own] for f in fields]
+    return eqx.tree_at(lambda m: [getattr(m, f) for f in fields], weights, cut)
 
 
 class Library(eqx.Module):
@@ -98,11 +124,11 @@ def library(paths, feet_names) -> Library:
     return Library(clips.motion, clips.positions, clips.database, clips.body, feet)
 
 
-def train_problem(lib: Library, train, pairs, cost) -> fitting.FittingProblem:
+def train_problem(lib: Library, train, pairs, cost, blend_costs=None) -> fitting.FittingProblem:
     """The `FittingProblem` of the training clips (the first ones of the library) and their candidates."""
     db = lib.database
     frames = int(np.asarray(db.clip_frames)[np.unique(np.asarray(db.clip)[train])].sum())
-    problem = fitting.fitting_problem(lib.positions, db, pairs, cost)
+    problem = fitting.fitting_problem(lib.positions, db, pairs, cost, blend_costs=blend_costs)
     # Only the training frames enter the point clouds (the training clips come first).
     return eqx.tree_at(lambda q: q.positions, problem, lib.positions[:frames])
 
@@ -116,13 +142,15 @@ def bootstrap_change(cost, base, rng, samples=2000):
     return tuple(float(x) for x in np.quantile(a / b - 1, [0.025, 0.975]))
 
 
-def evaluate(lib, test, distances, scales, rng):
+def evaluate(lib, test, distances, scales, rng, blends=None):
     """Mean held-out cost of each metric's nearest transitions, the same number for all, at each of `COUNTS`.
 
     Ungated metrics are all compared at each count. A gated one (the report's hybrid) may have fewer
     candidates than a count: it is then compared at its own count, against uniform weights at that count, in
-    rows of their own, and the others keep theirs.
+    rows of their own, and the others keep theirs. `blends` gives metrics whose transitions are blended at a
+    length of their own (a fitted blend length); the others are blended over the window.
     """
+    blends = blends or {}
     block = test[:, None] & test[None, :]
     masks = {}
     ungated = [name for name, (_, gate) in distances.items() if np.all(gate)]
@@ -148,25 +176,38 @@ def evaluate(lib, test, distances, scales, rng):
                 masks[f"uniform (at {name}'s count)", target] = fitting.top_transitions(
                     lib.database, uniform, count=int(mask.sum()), where=block
                 )
-    pairs = np.concatenate([np.argwhere(m) for m in masks.values()])
-    costs, valid = fitting.candidate_costs(
-        lib.motion, lib.database, pairs=(pairs[:, 0], pairs[:, 1]), feet=lib.feet, body=lib.body
-    )
-    assert valid.all(), "top_transitions keeps costable pairs only"
-    total = np.asarray(costs.total(scales))
-    rows, first = [], 0
+    # One costing per blend length, of every mask's pairs blended at that length.
+    parts = {}
+    for length in sorted({blends.get(name) for name, _ in masks}, key=lambda x: x or 0):
+        keys = [key for key in masks if blends.get(key[0]) == length]
+        pairs = np.concatenate([np.argwhere(masks[key]) for key in keys])
+        costs, valid = fitting.candidate_costs(
+            lib.motion,
+            lib.database,
+            pairs=(pairs[:, 0], pairs[:, 1]),
+            feet=lib.feet,
+            body=lib.body,
+            blend=length,
+        )
+        assert valid.all(), "top_transitions keeps costable pairs only"
+        total, first = np.asarray(costs.total(scales)), 0
+        for key in keys:
+            part = slice(first, first + int(masks[key].sum()))
+            first = part.stop
+            parts[key] = (total[part], {k: np.asarray(getattr(costs, k))[part] for k in TERMS})
+    rows = []
     for (name, count), m in masks.items():
         n = int(m.sum())
-        part = slice(first, first + n)
-        first += n
+        total, terms = parts[name, count]
         rows.append(
             dict(
                 metric=name,
                 target=count,
+                blend=blends.get(name) or lib.database.window,
                 transitions=n,
-                cost=float(total[part].mean()) if n else float("nan"),
-                **{k: float(np.asarray(getattr(costs, k))[part].mean()) for k in TERMS},
-                _costs=total[part],
+                cost=float(total.mean()) if n else float("nan"),
+                **{k: float(terms[k].mean()) if n else float("nan") for k in TERMS},
+                _costs=total,
             )
         )
     for r in rows:
@@ -196,12 +237,15 @@ def main(argv=None):
     order = rng.permutation(len(cmu))
     if args.quick:
         # The smoke run: the CMU test only (a second skeleton costs its own compilations).
-        n_train, n_test, n_bandai, per_row, steps, variants = 2, 1, 0, 6, 60, ("tied", "tied + velocity")
+        n_train, n_test, n_bandai, per_row, steps = 2, 1, 0, 6, 60
+        variants = ("tied", "tied + velocity", f"tied + velocity + rank {RANK}")
     elif args.full:
         n_train, n_test, n_bandai, per_row, steps = 6, 4, 16, 10, 200
-        variants = ("tied", "free", "tied + velocity", "free + velocity")
+        variants = ("tied", "free", "tied + velocity", "free + velocity", f"tied + velocity + rank {RANK}")
+        variants += ("tied + velocity + cells", "tied + velocity + blend")
     else:
-        n_train, n_test, n_bandai, per_row, steps, variants = 6, 4, 8, 6, 120, ("tied + velocity",)
+        n_train, n_test, n_bandai, per_row, steps = 6, 4, 8, 6, 120
+        variants = ("tied + velocity", f"tied + velocity + rank {RANK}")
     train_clips, test_clips = np.arange(n_train), np.arange(n_train, n_train + n_test)
     cmu_paths = [cmu[i] for i in order[: n_train + n_test]]
     bandai_paths = [bandai[i] for i in np.sort(rng.permutation(len(bandai))[:n_bandai])]
@@ -251,8 +295,28 @@ def main(argv=None):
         cmu_lib.motion, db, pairs=(index[rows], index[cols]), feet=cmu_lib.feet, body=cmu_lib.body
     )
     scales = fitting.cost_scales(costs, jnp.asarray(valid))
+    blend_costs = None
+    if any(variant_options(v)["blend"] for v in variants):
+        # Every candidate blended at every length, in the training scales (one unit for all lengths).
+        blend_costs = {
+            length: np.asarray(
+                fitting.candidate_costs(
+                    cmu_lib.motion,
+                    db,
+                    pairs=(index[rows], index[cols]),
+                    feet=cmu_lib.feet,
+                    body=cmu_lib.body,
+                    blend=length,
+                )[0].total(scales)
+            )[valid]
+            for length in BLENDS
+        }
     problem = train_problem(
-        cmu_lib, train, (index[rows][valid], index[cols][valid]), np.asarray(costs.total(scales))[valid]
+        cmu_lib,
+        train,
+        (index[rows][valid], index[cols][valid]),
+        np.asarray(costs.total(scales))[valid],
+        blend_costs,
     )
     momentum_scale = jnp.array(
         [float(np.mean(family[0][block][allowed]) / np.mean(d[block][allowed])) for d in family[1:3]]
@@ -265,7 +329,8 @@ def main(argv=None):
         active = None if label == "all" else jnp.asarray(np.isin(joints_all, joints_common))
         for variant in variants:
             advance()
-            velocity = "velocity" in variant
+            options = variant_options(variant)
+            velocity = options["velocity"]
             start = fitting.uniform_weights(
                 len(names),
                 WINDOW,
@@ -274,7 +339,13 @@ def main(argv=None):
                 active=active,
                 velocity=VELOCITY_START if velocity else None,
                 velocity_scale=VELOCITY_SCALE,
+                rank=options["rank"],
+                cells=options["cells"],
+                blends=len(BLENDS) if options["blend"] else None,
             )
+            groups_fitted = ("cells",) if options["cells"] else ("joints", "frames")
+            groups_fitted += ("momentum", *(("velocity",) if velocity else ()))
+            groups_fitted += ("rank",) * (options["rank"] > 1) + ("blend",) * options["blend"]
             result = fitting.fit_metric_weights(
                 problem,
                 start,
@@ -283,8 +354,8 @@ def main(argv=None):
                 learning_rate=0.05,
                 temperature=TEMPERATURE,
                 density=COUNTS,
-                joint_groups=groups if variant.startswith("tied") else None,
-                fit=("joints", "frames", "momentum", *(("velocity",) if velocity else ())),
+                joint_groups=groups if options["tied"] else None,
+                fit=groups_fitted,
             )
             fits[label, variant], curves[label, variant] = result.weights, np.asarray(result.loss)
 
@@ -301,18 +372,16 @@ def main(argv=None):
             np.asarray(lib.database.angular) <= HYBRID_ANGULAR
         )
         distances = {"uniform": (uniform, everywhere), "hybrid (report)": (uniform, gate)}
+        blends = {}
         for variant in variants:
             fit = fits[label, variant]
-            fitted = eqx.tree_at(lambda m, f=fit: m.joint_logits, fit, fit.joint_logits[own])
-            if fit.velocity_joint_logits is not None:
-                fitted = eqx.tree_at(
-                    lambda m: m.velocity_joint_logits, fitted, fit.velocity_joint_logits[own]
-                )
             distances[f"fitted ({variant})"] = (
-                np.asarray(fitting.metric_matrix(fitted, positions, lib.database)),
+                np.asarray(fitting.metric_matrix(restrict(fit, own), positions, lib.database)),
                 everywhere,
             )
-        for row in evaluate(lib, test, distances, scales, rng):
+            if fit.blend_logits is not None:
+                blends[f"fitted ({variant})"] = problem.blend_length(fit)
+        for row in evaluate(lib, test, distances, scales, rng, blends):
             table.append(dict(test=test_name, **row))
     advance()
     bar.close()
@@ -343,6 +412,11 @@ def main(argv=None):
                     velocity_joints=dict(
                         zip(names, np.asarray(wt.velocity_joint_weights).tolist(), strict=True)
                     ),
+                    cells=np.asarray(wt.cell_weights).tolist(),
+                    rank=wt.rank,
+                    blend=dict(zip(BLENDS, np.asarray(jax.nn.softmax(wt.blend_logits)).tolist(), strict=True))
+                    if wt.blend_logits is not None
+                    else None,
                     loss=curves[label, variant].tolist(),
                 )
                 for (label, variant), wt in fits.items()
@@ -357,6 +431,7 @@ def main(argv=None):
         "test",
         "metric",
         "target",
+        "blend",
         "transitions",
         "cost",
         "change_vs_uniform",
@@ -377,7 +452,11 @@ def main(argv=None):
             "thresholds). `+ velocity` adds the joints' velocities (frame differences inside the window) to "
             "the point cloud's closed form, with fitted joint weights and level. `change_vs_uniform` is the "
             "relative change of the mean held-out cost (negative is better) against uniform weights at the "
-            "same number of transitions, with a bootstrap 95 % interval. Where the gated hybrid has fewer "
+            "same number of transitions, with a bootstrap 95 % interval. `+ rank 2` replaces the separable "
+            "weight (joint weight times window-frame weight) by a per-joint, per-frame weight of rank 2 (two "
+            "separable components), `+ cells` by the full per-joint, per-frame weight, and `+ blend` fits the "
+            f"blend length among {BLENDS} frames with the metric (`blend`: the frames each row's transitions "
+            "are blended over). Where the gated hybrid has fewer "
             "candidates than a count, it is compared at its own count against uniform weights at that count "
             f"(rows `uniform (at ...'s count)`), and the other metrics keep theirs. Size: {size}.",
             "![weights and loss](weights_and_loss.png)",
@@ -389,9 +468,7 @@ def main(argv=None):
             "cloud but measures no transition cost; this table is where that claim is tested. Motion matching "
             "(Clavet; Holden et al.) weighs joint velocities as features, with hand-tuned weights and no "
             "held-out transition cost; here their velocity feature is fitted and tested on held-out walks. "
-            "The blend length and low-rank per-joint-per-frame weights were not fitted (a blend length "
-            "changes every candidate's cost, so it needs the candidates recosted per length). Tables: "
-            "[held_out_costs.csv](held_out_costs.csv), [weights.json](weights.json).",
+            "Tables: [held_out_costs.csv](held_out_costs.csv), [weights.json](weights.json).",
         ],
     )
     print(f"{int(valid.sum())} training candidates over {int(train.sum())} windows; {seconds:.0f} s")
@@ -435,7 +512,10 @@ def plot(args, lib, fits, curves, variants):
     parents = lib.motion.skeleton.parents
     weights = fits["all", variants[0]]
     jw = np.asarray(weights.joint_weights)
-    fig, axes = plt.subplots(1, 3, figsize=(16, 5), layout="constrained")
+    structured = [v for v in variants if fits["all", v].rank > 1]
+    fig, axes = plt.subplots(
+        1, 3 + bool(structured), figsize=(16 + 6 * bool(structured), 5), layout="constrained"
+    )
     ax = axes[0]
     for j, q in enumerate(parents):
         if q >= 0:
@@ -453,6 +533,12 @@ def plot(args, lib, fits, curves, variants):
         axes[2].plot(curve, label=f"{label} joints, {variant}")
     axes[2].set(xlabel="Adam step", ylabel="expected transition cost (soft)", title="fitting loss")
     axes[2].legend()
+    if structured:
+        cells = np.asarray(fits["all", structured[0]].cell_weights)
+        image = axes[3].imshow(cells.T * cells.size, aspect="auto", cmap="viridis")
+        fig.colorbar(image, ax=axes[3], label="weight × cells (1 = uniform)")
+        axes[3].set_yticks(np.arange(len(lib.motion.skeleton.names)), lib.motion.skeleton.names, fontsize=6)
+        axes[3].set(xlabel="window frame", title=f"per-joint, per-frame weight ({structured[0]})")
     _common.savefig(fig, args.out / "weights_and_loss.png")
 
 

@@ -349,38 +349,51 @@ def test_candidate_costs_on_a_real_clip_match_a_numpy_blend(cmu_dir):
     parents, offsets = motion.skeleton.parents, np.asarray(motion.skeleton.offsets)
     positions = numpy_forward_kinematics(parents, offsets, rotations, root)
     contact = np.asarray(fitting.foot_contacts(jnp.asarray(positions), feet=feet, dt=1 / 30))
-    x = np.arange(1, k + 1) / k
-    alpha = np.concatenate([[1.0], 2 * x**3 - 3 * x**2 + 1, [0.0]])
-    span_a, span_b = np.arange(i - 1, i + k + 1), np.arange(j - 1, j + k + 1)
-    c, s = np.cos(0.4), np.sin(0.4)
-    floor = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-    shift = np.array([0.3, 0.0, -0.2])
-    rot_b = rotations[span_b].copy()
-    rot_b[:, 0] = floor @ rot_b[:, 0]
-    root_b = root[span_b] @ floor.T + shift
-    played_rot = np.empty_like(rot_b)
-    for t in range(k + 2):
-        for joint in range(len(parents)):
-            pair = Rotation.from_matrix(np.stack([rotations[span_a[t], joint], rot_b[t, joint]]))
-            played_rot[t, joint] = Slerp([0.0, 1.0], pair)(1 - alpha[t]).as_matrix()
-    played_root = alpha[:, None] * root[span_a] + (1 - alpha[:, None]) * root_b
-    played = numpy_forward_kinematics(parents, offsets, played_rot, played_root)
-    a = positions[span_a]
-    b = numpy_forward_kinematics(parents, offsets, rot_b, root_b)
+    # The window's own blend, and a shorter one centred in the window (`blend=`): the same numpy blend
+    # over that blend's span.
+    shorter, _ = fitting.candidate_costs(
+        motion, database, pairs=(np.array([i]), np.array([j])), feet=feet, body=body, batch_size=4, blend=3
+    )
+    for blend, measured in ((k, costs), (3, shorter)):
+        offset = (k - blend) // 2
+        x = np.arange(1, blend + 1) / blend
+        alpha = np.concatenate([[1.0], 2 * x**3 - 3 * x**2 + 1, [0.0]])
+        span_a = np.arange(i - 1 + offset, i + offset + blend + 1)
+        span_b = np.arange(j - 1 + offset, j + offset + blend + 1)
+        c, s = np.cos(0.4), np.sin(0.4)
+        floor = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+        shift = np.array([0.3, 0.0, -0.2])
+        rot_b = rotations[span_b].copy()
+        rot_b[:, 0] = floor @ rot_b[:, 0]
+        root_b = root[span_b] @ floor.T + shift
+        played_rot = np.empty_like(rot_b)
+        for t in range(blend + 2):
+            for joint in range(len(parents)):
+                pair = Rotation.from_matrix(np.stack([rotations[span_a[t], joint], rot_b[t, joint]]))
+                played_rot[t, joint] = Slerp([0.0, 1.0], pair)(1 - alpha[t]).as_matrix()
+        played_root = alpha[:, None] * root[span_a] + (1 - alpha[:, None]) * root_b
+        played = numpy_forward_kinematics(parents, offsets, played_rot, played_root)
+        a = positions[span_a]
+        b = numpy_forward_kinematics(parents, offsets, rot_b, root_b)
 
-    foot = played[:, list(feet)][..., [0, 2]]
-    step = np.linalg.norm(np.diff(foot, axis=0), axis=-1)
-    blended = alpha[:, None] * contact[span_a] + (1 - alpha[:, None]) * contact[span_b]
-    skate = np.sum(0.5 * (blended[1:] + blended[:-1]) * step)
-    np.testing.assert_allclose(costs.skate[0], skate, rtol=1e-9)
+        foot = played[:, list(feet)][..., [0, 2]]
+        step = np.linalg.norm(np.diff(foot, axis=0), axis=-1)
+        blended = alpha[:, None] * contact[span_a] + (1 - alpha[:, None]) * contact[span_b]
+        skate = np.sum(0.5 * (blended[1:] + blended[:-1]) * step)
+        np.testing.assert_allclose(measured.skate[0], skate, rtol=1e-9)
 
-    def second(x):
-        return (x[2:] - 2 * x[1:-1] + x[:-2]) * 30.0**2
+        def second(x):
+            return (x[2:] - 2 * x[1:-1] + x[:-2]) * 30.0**2
 
-    inner = alpha[1:-1, None, None]
-    excess = second(played) - inner * second(a) - (1 - inner) * second(b)
-    np.testing.assert_allclose(costs.acceleration[0], np.sqrt(np.mean(np.sum(excess**2, axis=-1))), rtol=1e-9)
-    assert float(costs.acceleration[0]) > 1.0  # a real mismatch, far from round-off
+        inner = alpha[1:-1, None, None]
+        excess = second(played) - inner * second(a) - (1 - inner) * second(b)
+        np.testing.assert_allclose(
+            measured.acceleration[0], np.sqrt(np.mean(np.sum(excess**2, axis=-1))), rtol=1e-9
+        )
+        assert float(measured.acceleration[0]) > 1.0  # a real mismatch, far from round-off
+    # Same two windows, a shorter blend: the same mismatch invented over fewer frames.
+    assert float(shorter.acceleration[0]) > float(costs.acceleration[0])
+    span_a = np.arange(i - 1, i + k + 1)
     # A window blended into itself invents nothing: only the skate of its own feet remains.
     for term in (costs.acceleration, costs.linear, costs.angular):
         assert abs(float(term[1])) < 1e-6, term
@@ -756,3 +769,62 @@ def test_a_non_separable_cost_is_fitted_better_by_low_rank_and_full_weights():
     assert losses["rank 2"] < 0.9 * losses["separable"], losses
     assert losses["full"] < 0.9 * losses["separable"], losses
     assert on_true > 0.8, on_true
+
+
+def test_blend_length_is_fitted_as_a_mixture_of_the_lengths_costs():
+    problem = small_problem()
+    rng = np.random.default_rng(13)
+    n = problem.cost.shape[0]
+    # Three blend lengths: the problem's own cost, a dearer one, and one unrelated to the metric.
+    rows = [problem.cost, 1.4 * problem.cost + 0.05, jnp.asarray(rng.uniform(0.5, 1.5, n))]
+    blended = fitting.FittingProblem(
+        **{f: getattr(problem, f) for f in ("positions", "start", "source", "target", "linear", "angular")},
+        cost=problem.cost,
+        window=problem.window,
+        blend_cost=jnp.stack(rows),
+        blend_lengths=(4, 3, 2),
+    )
+    weights = fitting.uniform_weights(6, WINDOW, momentum=0.3, blends=3)
+    weights = eqx.tree_at(lambda w: w.blend_logits, weights, jnp.asarray(rng.normal(size=3)))
+    loss = jax.jit(lambda w: fitting.expected_transition_cost(w, blended, temperature=0.1, density=0.4))
+    # The loss is the mixture of the lengths' own losses (the selection does not depend on the length).
+    plain = eqx.tree_at(lambda w: w.blend_logits, weights, None)
+    own = [
+        float(
+            fitting.expected_transition_cost(
+                plain, eqx.tree_at(lambda q: q.cost, problem, r), temperature=0.1, density=0.4
+            )
+        )
+        for r in rows
+    ]
+    share = np.exp(np.asarray(weights.blend_logits)) / np.exp(np.asarray(weights.blend_logits)).sum()
+    assert float(loss(weights)) == pytest.approx(share @ np.array(own), rel=1e-12)
+    # Its gradient against finite differences, and against the softmax's: share * (own - loss).
+    grad = np.asarray(jax.grad(loss)(weights).blend_logits)
+    np.testing.assert_allclose(grad, share * (np.array(own) - share @ np.array(own)), rtol=1e-9, atol=1e-12)
+    eps = 1e-5
+    x = np.asarray(weights.blend_logits)
+    for k in range(3):
+        e = np.eye(3)[k] * eps
+        up, down = (eqx.tree_at(lambda w: w.blend_logits, weights, jnp.asarray(x + s * e)) for s in (1, -1))
+        assert grad[k] == pytest.approx((float(loss(up)) - float(loss(down))) / (2 * eps), rel=1e-5, abs=1e-9)
+    # A fit of the length with the metric picks the cheapest one.
+    start = fitting.uniform_weights(6, WINDOW, momentum=0.3, blends=3)
+    fit = fitting.fit_metric_weights(
+        blended, start, key=jax.random.key(0), steps=60, fit=("joints", "frames", "blend")
+    )
+    assert blended.blend_length(fit.weights) == 4 and float(fit.weights.blend_logits[0]) > 1.0
+    assert float(jax.nn.softmax(fit.weights.blend_logits)[0]) > 0.9
+    with pytest.raises(ValueError, match="blend_logits"):
+        fitting.expected_transition_cost(start, problem, temperature=0.1, density=0.4)
+    with pytest.raises(ValueError, match="blend_cost"):
+        fitting.FittingProblem(
+            **{
+                f: getattr(problem, f)
+                for f in ("positions", "start", "source", "target", "linear", "angular")
+            },
+            cost=problem.cost,
+            window=problem.window,
+            blend_cost=jnp.stack(rows),
+            blend_lengths=(4, 3),
+        )

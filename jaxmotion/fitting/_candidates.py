@@ -176,6 +176,7 @@ def candidate_costs(
     feet: tuple[int, ...],
     body: BodyModel,
     batch_size: int = 256,
+    blend: int | None = None,
 ) -> tuple[TransitionCost, Bool[np.ndarray, " n"]]:
     """The `transition_cost` of candidate transitions `(i, j)` between database windows, blended as played.
 
@@ -198,6 +199,10 @@ def candidate_costs(
     - `feet`: indices of the foot joints (ankles and toes, say).
     - `body`: the `BodyModel` of the skeleton (momentum, and the body mass).
     - `batch_size`: pairs costed per call (memory grows linearly with it).
+    - `blend`: frames of the blend, `1 .. window` (default the window, Kovar's choice). A shorter blend
+        `ℓ` is centred in the windows: it blends A's frames `i + o .. i + o + ℓ - 1` into B's
+        `j + o .. j + o + ℓ - 1`, `o = (window - ℓ) // 2`, with `ease_weights(ℓ)`, and is costed over its
+        own `ℓ + 2` frames (the transitions that exist are the same, `costable_pairs`).
 
     **Returns:**
 
@@ -214,7 +219,10 @@ def candidate_costs(
     w = database.start.shape[0]
     if ii.size and (min(ii.min(), jj.min()) < 0 or max(ii.max(), jj.max()) >= w):
         raise ValueError(f"pairs must index the database's {w} windows")
-    k = database.window
+    window = database.window
+    k = window if blend is None else blend
+    if not isinstance(k, int) or not 1 <= k <= window:
+        raise ValueError(f"blend must be an int in 1 .. window ({window}), got {blend!r}")
     positions, _ = forward_kinematics(motion)
     dt = 1.0 / motion.frame_rate
     contact = np.asarray(
@@ -223,7 +231,9 @@ def candidate_costs(
     valid = costable_pairs(database)[ii, jj]
     # Out-of-clip spans are clamped to real frames and dropped through `valid`.
     spans = np.clip(
-        np.asarray(database.start)[:, None] + np.arange(-1, k + 1)[None, :], 0, motion.num_frames - 1
+        np.asarray(database.start)[:, None] + (window - k) // 2 + np.arange(-1, k + 1)[None, :],
+        0,
+        motion.num_frames - 1,
     )
     source = tuple(
         None if x is None else np.asarray(x)

@@ -64,6 +64,10 @@ class MetricWeights(eqx.Module):
     - `rank_frame_logits`, `rank_joint_logits`: `(rank - 1, window)` and `(rank - 1, joints)`, the
         components beyond the separable one (both given with `rank_logits`, or all three `None`).
     - `cell_logits`: `(window, joints)`, the full per-joint, per-frame weight, or `None` (default).
+    - `blend_logits`: `(lengths,)`, or `None` (default). Not part of the distance: the logits of a choice of
+        blend length among a `FittingProblem`'s `blend_lengths`, fitted with the metric (the loss is then the
+        expected cost of the selected transitions under `softmax(blend_logits)`, a mixture of the lengths'
+        costs; `FittingProblem.blend_length` reads the chosen one).
     """
 
     joint_logits: Float[Array, " joints"]
@@ -77,6 +81,7 @@ class MetricWeights(eqx.Module):
     rank_frame_logits: Float[Array, "extra window"] | None = None
     rank_joint_logits: Float[Array, "extra joints"] | None = None
     cell_logits: Float[Array, "window joints"] | None = None
+    blend_logits: Float[Array, " lengths"] | None = None
 
     def __check_init__(self):
         window, joints = self.frame_logits.shape[0], self.joint_logits.shape[0]
@@ -99,6 +104,8 @@ class MetricWeights(eqx.Module):
                 raise ValueError("give either the low-rank logits or cell_logits, not both")
         if self.cell_logits is not None and self.cell_logits.shape != (window, joints):
             raise ValueError(f"cell_logits must have shape {(window, joints)}, got {self.cell_logits.shape}")
+        if self.blend_logits is not None and self.blend_logits.ndim != 1:
+            raise ValueError(f"blend_logits must be a vector, got shape {self.blend_logits.shape}")
         if self.joint_logits.ndim != 1 or self.frame_logits.ndim != 1:
             raise ValueError("joint_logits and frame_logits must be vectors")
         if self.momentum_logits.shape != (2,) or self.momentum_scale.shape != (2,):
@@ -175,6 +182,7 @@ def uniform_weights(
     velocity_scale: float | Float[Array, ""] = 1.0,
     rank: int = 1,
     cells: bool = False,
+    blends: int | None = None,
 ) -> MetricWeights:
     """Kovar's metric: equal weights on every (active) joint and window frame.
 
@@ -190,6 +198,8 @@ def uniform_weights(
     - `rank`: components of the low-rank per-joint, per-frame weight (see `MetricWeights`); above one, the
         extra components start uniform too (equal logits: a fit's starting noise tells them apart).
     - `cells`: give the full per-joint, per-frame weight (`cell_logits`) instead (with `rank` one).
+    - `blends`: the number of blend lengths to choose among (`blend_logits`, equal: an even mixture);
+        `None` (default) for none.
 
     **Returns:**
 
@@ -214,6 +224,7 @@ def uniform_weights(
         rank_frame_logits=None if rank == 1 else jnp.zeros((rank - 1, window), float),
         rank_joint_logits=None if rank == 1 else jnp.asarray(np.tile(joint_logits, (rank - 1, 1)), float),
         cell_logits=jnp.asarray(np.tile(joint_logits, (window, 1)), float) if cells else None,
+        blend_logits=None if blends is None else jnp.zeros(blends, float),
     )
 
 
@@ -232,6 +243,10 @@ class FittingProblem(eqx.Module):
     - `linear`, `angular`: the weight-free momentum distances of the candidates, `(n,)`.
     - `cost`: the total cost of each candidate (`TransitionCost.total`), `(n,)`.
     - `window`: frames per window (static).
+    - `blend_cost`: `(lengths, n)`, each candidate's total cost blended over each of `blend_lengths`
+        frames (`candidate_costs(blend=...)`), or `None` (default): what a fit of `blend_logits` chooses
+        among.
+    - `blend_lengths`: the lengths, frames (static), with `blend_cost`.
     """
 
     positions: Float[Array, "frames joints 3"]
@@ -242,9 +257,18 @@ class FittingProblem(eqx.Module):
     angular: Float[Array, " n"]
     cost: Float[Array, " n"]
     window: int = eqx.field(static=True)
+    blend_cost: Float[Array, "lengths n"] | None = None
+    blend_lengths: tuple[int, ...] | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         n = self.source.shape
+        if (self.blend_cost is None) != (self.blend_lengths is None):
+            raise ValueError("FittingProblem: `blend_cost` and `blend_lengths` go together")
+        if self.blend_cost is not None and self.blend_cost.shape != (len(self.blend_lengths), *n):
+            raise ValueError(
+                f"FittingProblem: `blend_cost` must have shape {(len(self.blend_lengths), *n)} (lengths, n), "
+                f"got {self.blend_cost.shape}"
+            )
         for name in ("target", "linear", "angular", "cost"):
             if getattr(self, name).shape != n:
                 raise ValueError(
@@ -255,12 +279,31 @@ class FittingProblem(eqx.Module):
                 f"FittingProblem: `positions` must be (frames, joints, 3), got {self.positions.shape}"
             )
 
+    def blend_length(self, weights: "MetricWeights") -> int:
+        """The blend length a fit chose: the most likely of `blend_lengths` under `weights.blend_logits`."""
+        if weights.blend_logits is None or self.blend_lengths is None:
+            raise ValueError("blend_length: needs weights with blend_logits and a problem with blend_lengths")
+        return self.blend_lengths[int(np.argmax(np.asarray(weights.blend_logits)))]
+
+    def candidate_cost(self, weights: "MetricWeights") -> Float[Array, " n"]:
+        """The candidates' costs the loss uses: `cost`, or the mixture of `blend_cost` under `blend_logits`."""
+        if weights.blend_logits is None:
+            return self.cost
+        if self.blend_cost is None or weights.blend_logits.shape != (self.blend_cost.shape[0],):
+            raise ValueError(
+                f"blend_logits {weights.blend_logits.shape} need a problem with a `blend_cost` of as many "
+                f"lengths, got {None if self.blend_cost is None else self.blend_cost.shape}"
+            )
+        return jax.nn.softmax(weights.blend_logits) @ self.blend_cost
+
 
 def fitting_problem(
     positions: Float[Array, "frames joints 3"],
     database: TransitionDatabase,
     pairs: tuple[Int[np.ndarray, " n"], Int[np.ndarray, " n"]],
     cost: Float[ArrayLike, " n"],
+    *,
+    blend_costs: dict[int, Float[ArrayLike, " n"]] | None = None,
 ) -> FittingProblem:
     """A `FittingProblem` from a database, its clips' joint positions and costed candidate transitions.
 
@@ -272,6 +315,8 @@ def fitting_problem(
     - `pairs`: `(i, j)`, the windows each candidate leaves and arrives on (the valid ones of
         `candidate_costs`).
     - `cost`: their total costs (`TransitionCost.total`).
+    - `blend_costs`: blend length (frames) to the candidates' total costs at that length, for a fit of the
+        blend length (see `FittingProblem`); default none.
 
     **Returns:**
 
@@ -291,6 +336,8 @@ def fitting_problem(
         angular=jnp.asarray(np.asarray(database.angular)[i, j]),
         cost=jnp.asarray(cost),
         window=database.window,
+        blend_cost=None if blend_costs is None else jnp.stack([jnp.asarray(c) for c in blend_costs.values()]),
+        blend_lengths=None if blend_costs is None else tuple(int(k) for k in blend_costs),
     )
 
 

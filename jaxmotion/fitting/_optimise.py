@@ -39,6 +39,7 @@ _GROUPS = {
     "velocity": ("velocity_logit", "velocity_joint_logits"),
     "rank": ("rank_logits", "rank_frame_logits", "rank_joint_logits"),
     "cells": ("cell_logits",),
+    "blend": ("blend_logits",),
 }
 # Fields whose last axis is the joints: tied joints share their entries.
 _JOINT_SHAPED = ("joint_logits", "velocity_joint_logits", "rank_joint_logits", "cell_logits")
@@ -126,8 +127,9 @@ def fit_metric_weights(
     - `fit`: which groups to fit, among `"joints"`, `"frames"`, `"momentum"`, `"velocity"` (its level and,
         where `initial` has them, its joint logits, tied as the point cloud's), `"rank"` (the low-rank
         components beyond the separable one, where `initial` has them: `uniform_weights(rank=...)`) and
-        `"cells"` (the full per-joint, per-frame weight, `uniform_weights(cells=True)`); the others stay at
-        `initial`. Naming `"rank"` or `"cells"` where `initial` lacks them is an error.
+        `"cells"` (the full per-joint, per-frame weight, `uniform_weights(cells=True)`) and `"blend"` (the blend
+        length among the problem's `blend_lengths`, `uniform_weights(blends=...)`); the others stay at
+        `initial`. Naming `"rank"`, `"cells"` or `"blend"` where `initial` lacks them is an error.
     - `joint_groups`: a group label per joint (default: every joint its own group). The initial logits of a
         group must be equal (all `-inf` for switched-off joints).
 
@@ -140,7 +142,7 @@ def fit_metric_weights(
         raise ValueError(f"fit must name some of {tuple(_GROUPS)}, got {fit}")
     if steps < 1:
         raise ValueError(f"steps must be positive, got {steps}")
-    lacking = {g for g in fit if g in ("rank", "cells") and getattr(initial, _GROUPS[g][0]) is None}
+    lacking = {g for g in fit if g in ("rank", "cells", "blend") and getattr(initial, _GROUPS[g][0]) is None}
     if lacking:
         raise ValueError(f"fit names {sorted(lacking)}, which `initial` does not have (see uniform_weights)")
     joints = initial.joint_logits.shape[0]

@@ -78,7 +78,8 @@ def expected_transition_cost(
 
     **Returns:**
 
-    `sum(soft_transition_weights(distances) * cost)`, a scalar.
+    `sum(soft_transition_weights(distances) * cost)`, a scalar (the cost mixed over the problem's blend
+    lengths where `weights` has `blend_logits`).
     """
     return _expected_cost(weights, _pair_moments(problem), problem, temperature, density)
 
@@ -91,8 +92,9 @@ def _expected_cost(weights, moments, problem, temperature, density):
     densities = density if isinstance(density, tuple) else (density,)
     if not densities:
         raise ValueError("density: give at least one")
+    cost = problem.candidate_cost(weights)
     total = 0.0
     for d in densities:
         selection = soft_transition_weights(distance, temperature=temperature, density=d, valid=valid)
-        total = total + jnp.sum(selection[at] * problem.cost)
+        total = total + jnp.sum(selection[at] * cost)
     return total / len(densities)
