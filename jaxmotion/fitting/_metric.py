@@ -354,7 +354,9 @@ class _PairMoments(NamedTuple):
 
     floor: Float[Array, "windows points 2"]  # each window's (x, z), centred on the window's own mean
     products: Float[Array, "n 3 points"]  # per pair: x x' + z z', x z' - z x', |p|²_xz + |q|²_xz + (y - y')²
-    velocity: Float[Array, "n 3 vpoints"]  # the same products of the frame differences (no centring)
+    # The same products of the frame differences (no centring), averaged over the window's differences: the
+    # velocity term's frame weights are uniform, so only its joint weights are left to apply.
+    velocity: Float[Array, "n 3 joints"]
 
 
 def _pair_moments(problem: "FittingProblem") -> _PairMoments:
@@ -365,7 +367,6 @@ def _pair_moments(problem: "FittingProblem") -> _PairMoments:
     centre = jnp.mean(points, axis=1, keepdims=True) * jnp.array([1.0, 0.0, 1.0])[None, None, :]
     points = points - centre
     steps = problem.positions[frames[:, 1:]] - problem.positions[frames[:, :-1]]
-    steps = steps.reshape(frames.shape[0], -1, 3)
 
     def products(p, q):
         x, y, z = p[..., 0], p[..., 1], p[..., 2]
@@ -377,7 +378,10 @@ def _pair_moments(problem: "FittingProblem") -> _PairMoments:
     return _PairMoments(
         floor=points[..., ::2],
         products=products(points[problem.source], points[problem.target]),
-        velocity=products(steps[problem.source], steps[problem.target]),
+        # (n, 3, window - 1, joints) averaged over the differences (none for a window of one frame).
+        velocity=jnp.mean(products(steps[problem.source], steps[problem.target]), axis=2)
+        if problem.window > 1
+        else jnp.zeros((problem.source.shape[0], 3, problem.positions.shape[1]), problem.positions.dtype),
     )
 
 
@@ -397,9 +401,9 @@ def _point_cloud(
     sums = moments.products @ w  # (n, 3)
     centroid = jnp.einsum("wpc,p->wc", moments.floor, w)
     ci, cj = centroid[problem.source], centroid[problem.target]
-    steps = problem.window - 1
-    u = jnp.broadcast_to(weights.velocity_joint_weights / max(steps, 1), (steps, w.size // problem.window))
-    velocity = weights.velocity_weight * (moments.velocity @ u.reshape(-1))  # (n, 3); zero when switched off
+    velocity = weights.velocity_weight * (
+        moments.velocity @ weights.velocity_joint_weights
+    )  # (n, 3); 0 if off
     b = sums[:, 0] - jnp.sum(ci * cj, axis=-1) + velocity[:, 0]
     a = sums[:, 1] - (ci[:, 0] * cj[:, 1] - ci[:, 1] * cj[:, 0]) + velocity[:, 1]
     spread = sums[:, 2] - jnp.sum(ci**2 + cj**2, axis=-1) + velocity[:, 2]
