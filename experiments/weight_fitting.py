@@ -253,6 +253,7 @@ def main(argv=None):
     stages = ["CMU clips", *(["Bandai clips"] if n_bandai else []), "candidate costs"]
     stages += [f"fit {label} {v}" for label in labels for v in variants]
     stages += ["CMU held out", *(["Bandai held out"] if n_bandai else [])]
+    stages += ["CMU in-sample"] if args.full else []
     bar = _common.progress(stages, desc="weight fitting")
     stage, timings, current = iter(bar), {}, [None, 0.0, 0.0]
 
@@ -278,6 +279,10 @@ def main(argv=None):
         bandai_common = np.array([bandai_names.index(n) for n in CMU_TO_BANDAI.values()])
         all_clips = bandai_lib.windows(np.arange(n_bandai))
         tests.append(("bandai_test", bandai_lib, all_clips, "common", bandai_common, joints_common))
+    if args.full:
+        # In-sample: the training clips themselves, by the same protocol (not a test: it separates what the
+        # metric family can reach on the clips it was fitted on from what carries over to new clips).
+        tests.append(("cmu_train (in-sample)", cmu_lib, train, "all", joints_all, joints_all))
 
     advance()
     legs = np.isin(np.array(names), CMU_LEGS)
@@ -438,7 +443,8 @@ def main(argv=None):
         "change_low",
         "change_high",
     )
-    verdicts = target_verdicts(table, [t[0] for t in tests], [f"fitted ({v})" for v in variants])
+    held_out = [t[0] for t in tests if not t[0].endswith("(in-sample)")]
+    verdicts = target_verdicts(table, held_out, [f"fitted ({v})" for v in variants])
     size = "--quick" if args.quick else "--full" if args.full else "default"
     _common.write_summary(
         args.out,
