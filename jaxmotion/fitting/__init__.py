@@ -14,6 +14,13 @@ family of metrics; `candidate_costs` in fixed-shape compiled batches), and the f
 those candidates only, by the closed form of Kovar's alignment (`metric_distance`). Held-out comparisons take
 the same number of transitions from every metric, by rank (`top_transitions`), and the all-pairs matrix of a
 metric comes from the tiled kernel (`metric_matrix`).
+
+Beyond the separable weight (joint weight times window-frame weight), `uniform_weights(rank=r)` starts a
+per-joint, per-frame weight of rank `r` (`r` separable components; the all-pairs kernel stays O(N² (J + k))
+per component) and `uniform_weights(cells=True)` the full one; `fit=(..., "rank")` or `("cells",)` fit them.
+The blend length is fitted with the metric from candidates costed at several lengths
+(`candidate_costs(blend=...)`, `fitting_problem(blend_costs=...)`, `uniform_weights(blends=...)`,
+`fit=(..., "blend")`): the loss is then the expected cost under a softmax mixture of the lengths.
 """
 
 from ._candidates import candidate_costs as candidate_costs
