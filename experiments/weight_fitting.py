@@ -25,7 +25,9 @@ costed at every length; the held-out transitions of that metric are blended at i
 Sizes: `--quick` fits on 2 CMU clips, tests on 1, and skips the Bandai test; the default fits on 6 CMU clips
 (tied weights with velocities, separable and rank 2, 120 Adam steps), tests on the other 4 and on 8 Bandai
 walks; `--full` adds the tied weights without velocities, the free (untied) variants, the full weight and
-the blend length, 200 steps, more candidates per window and all 16 Bandai walks.
+the blend length, 200 steps, more candidates per window and all 16 Bandai walks, and compares the metrics on
+the training clips too (`cmu_train (in-sample)`, by the same protocol: what the metric family reaches on the
+clips it was fitted on, against what carries over).
 """
 
 import time
@@ -470,11 +472,20 @@ def main(argv=None):
             "Target (issue 20): at least −20 % against uniform weights on both held-out sets at every count, "
             "with the 95 % interval below zero. Per fitted metric and held-out set (worst count):",
             _common.markdown_table(verdicts),
+            "Structure of the fitted point-cloud weights (`cell_weights`, window frames × joints): the "
+            "share of the weight on the heaviest window frame, and the second singular value of the weight "
+            "relative to the first (0 for a separable weight); for `+ blend`, the fitted mixture over the "
+            "blend lengths.",
+            _common.markdown_table(weight_structure(fits, problem)),
             "Claims beside ours: the report proposes the hybrid as giving better transitions than the point "
             "cloud but measures no transition cost; this table is where that claim is tested. Motion matching "
             "(Clavet; Holden et al.) weighs joint velocities as features, with hand-tuned weights and no "
             "held-out transition cost; here their velocity feature is fitted and tested on held-out walks. "
-            "Tables: [held_out_costs.csv](held_out_costs.csv), [weights.json](weights.json).",
+            "Issue 20's suggestion of a low-rank per-joint, per-frame weight is the `+ rank 2` rows (the "
+            "structure table shows whether the second component is used: a ratio near 0 means the fit "
+            "stayed separable), `+ cells` its unstructured limit (`--full`), and `+ blend` the blend length "
+            "learnt with the metric (`--full`; lengths up to the window, as the windows the metric compares "
+            "are the frames blended). Tables: [held_out_costs.csv](held_out_costs.csv), [weights.json](weights.json).",
         ],
     )
     print(f"{int(valid.sum())} training candidates over {int(train.sum())} windows; {seconds:.0f} s")
@@ -485,6 +496,31 @@ def main(argv=None):
             f"{100 * r['change_high']:+.1f}])"
         )
     return table
+
+
+def weight_structure(fits, problem):
+    """Per fit: the heaviest window frame and its share, the weight's singular-value ratio, the blend."""
+    out = []
+    for (label, variant), wt in fits.items():
+        cells = np.asarray(wt.cell_weights)
+        frames = cells.sum(axis=1)
+        singular = np.linalg.svd(cells, compute_uv=False)
+        blend = "-"
+        if wt.blend_logits is not None:
+            share = np.asarray(jax.nn.softmax(wt.blend_logits))
+            blend = ", ".join(f"{n}: {x:.2f}" for n, x in zip(problem.blend_lengths, share, strict=True))
+        out.append(
+            dict(
+                joints=label,
+                metric=f"fitted ({variant})",
+                rank=wt.rank,
+                heaviest_frame=int(np.argmax(frames)),
+                its_share=float(frames.max()),
+                second_singular_ratio=float(singular[1] / singular[0]) if singular.size > 1 else 0.0,
+                blend_mixture=blend,
+            )
+        )
+    return out
 
 
 def target_verdicts(table, tests, metrics, target=-0.20):
