@@ -1,6 +1,6 @@
 """Experiment scripts: each reproduces a study and writes figures (PNG) and tables (CSV/JSON) to results/."""
 
-# Every experiment module, in the order `python -m experiments` runs them. Each defines `main(argv)`.
+# Every experiment module, in the order of the results page. Each defines `main(argv)`.
 EXPERIMENTS: tuple[str, ...] = (
     "momentum_schemes",
     "threshold_study",
@@ -8,4 +8,14 @@ EXPERIMENTS: tuple[str, ...] = (
     "weight_fitting",
     "recovery_paper",
     "conic_noise",
+)
+# The order `python -m experiments` starts them in, the longest default run first (measured on 2 cores), so
+# that studies run side by side finish close together.
+LONGEST_FIRST: tuple[str, ...] = (
+    "conic_noise",
+    "recovery_paper",
+    "weight_fitting",
+    "synthesis_demo",
+    "threshold_study",
+    "momentum_schemes",
 )

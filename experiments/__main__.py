@@ -1,19 +1,36 @@
-"""Run every experiment: `python -m experiments [--quick | --full] [--out DIR] [--data DIR] [--only NAME ...]`.
+"""Run every experiment: `python -m experiments [--quick | --full] [--out DIR] [--data DIR] [--only NAME ...]
+[--jobs N]`.
 
-Each study writes its figures, tables and a `summary.md` into `OUT/NAME/`; the run ends by assembling the
-summaries of the studies it ran, in `EXPERIMENTS` order, into one page, `OUT/README.md`.
+Each study runs in its own process (`python -m experiments.NAME`), `--jobs` of them at a time, the longest
+first; its output goes to `OUT/NAME/log.txt`, and it writes its figures, tables and a `summary.md` into
+`OUT/NAME/`. The run ends by assembling the summaries of the studies it ran, in `EXPERIMENTS` order, into one
+page, `OUT/README.md`.
+
+Why processes: most of a default study's time is tracing and compiling, which use one core each, so two
+studies side by side on two cores take little more than the longer of the two; and each study's memory is
+returned when it ends.
 """
 
 import argparse
-import importlib
 import os
 import pathlib
 import re
+import subprocess
 import sys
 import time
 
-from experiments import EXPERIMENTS
+from experiments import EXPERIMENTS, LONGEST_FIRST
 from experiments._common import RESULTS_ROOT, progress
+
+LOG_NAME = "log.txt"
+LOG_TAIL_LINES = 20  # of a failed study's log, printed with its failure
+
+
+def _available_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 def main(argv=None) -> int:
@@ -24,28 +41,22 @@ def main(argv=None) -> int:
     size.add_argument("--full", action="store_true", help="every study at its paper-grade size (slower)")
     p.add_argument("--data", type=pathlib.Path, default=None, help="motion-capture folder")
     p.add_argument("--only", nargs="+", choices=EXPERIMENTS, default=None, help="run only these")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="studies run at the same time (default: the cores available, at most 2 per study's needs)",
+    )
     p.add_argument("--list", action="store_true", help="list the experiments and exit")
     args = p.parse_args(argv)
     if args.list:
         print("\n".join(EXPERIMENTS))
         return 0
+    jobs = args.jobs if args.jobs is not None else max(1, min(2, _available_cores()))
+    if jobs < 1:
+        p.error(f"--jobs must be at least 1, got {args.jobs}")
     names = [n for n in EXPERIMENTS if n in (args.only or EXPERIMENTS)]
-    failures, seconds = [], {}
-    for name in progress(names, desc="experiments"):
-        forwarded = ["--out", str(args.out / name)] + (["--quick"] if args.quick else [])
-        forwarded += ["--full"] if args.full else []
-        if args.data is not None:
-            forwarded += ["--data", str(args.data)]
-        start = time.perf_counter()
-        print(f"== {name}", flush=True)
-        try:
-            importlib.import_module(f"experiments.{name}").main(forwarded)
-        except Exception as error:  # one failed study should not hide the others' results
-            failures.append(name)
-            print(f"!! {name} failed: {type(error).__name__}: {error}", file=sys.stderr)
-            continue
-        seconds[name] = time.perf_counter() - start
-        print(f"   {name} done in {seconds[name]:.1f} s -> {args.out / name}", flush=True)
+    seconds, failures = _run_all(names, args, jobs)
     size = "--quick" if args.quick else "--full" if args.full else "default"
     page = write_results_page(args.out, names, seconds, failures, size)
     print(f"results page: {page}", flush=True)
@@ -54,6 +65,58 @@ def main(argv=None) -> int:
         return 1
     return 0
 
+
+def _command(name: str, args) -> list[str]:
+    command = [sys.executable, "-m", f"experiments.{name}", "--out", str(args.out / name)]
+    command += ["--quick"] if args.quick else ["--full"] if args.full else []
+    if args.data is not None:
+        command += ["--data", str(args.data)]
+    return command
+
+
+def _run_all(names, args, jobs):
+    """Run the studies, `jobs` at a time, longest first; the seconds each took and the names that failed."""
+    pending = sorted(names, key=LONGEST_FIRST.index)
+    running, seconds, failures = {}, {}, []
+    bar = progress(range(len(names)), desc="experiments")
+    bar_iter = iter(bar)
+    # Study processes run with the same working directory and a path that finds this checkout's packages first.
+    env = dict(
+        os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(_ROOT), os.environ.get("PYTHONPATH")]))
+    )
+    while pending or running:
+        while pending and len(running) < jobs:
+            name = pending.pop(0)
+            (args.out / name).mkdir(parents=True, exist_ok=True)
+            log = open(args.out / name / LOG_NAME, "w")
+            print(f"== {name} (log: {args.out / name / LOG_NAME})", flush=True)
+            process = subprocess.Popen(_command(name, args), stdout=log, stderr=subprocess.STDOUT, env=env)
+            running[name] = (process, log, time.perf_counter())
+        time.sleep(0.2)
+        for name, (process, log, started) in list(running.items()):
+            if process.poll() is None:
+                continue
+            log.close()
+            del running[name]
+            next(bar_iter, None)
+            took = time.perf_counter() - started
+            if process.returncode == 0:
+                seconds[name] = took
+                print(f"   {name} done in {took:.1f} s -> {args.out / name}", flush=True)
+                continue
+            failures.append(name)
+            tail = (args.out / name / LOG_NAME).read_text().splitlines()[-LOG_TAIL_LINES:]
+            print(
+                f"!! {name} failed (exit {process.returncode}) after {took:.1f} s; the end of its log:\n    "
+                + "\n    ".join(tail),
+                file=sys.stderr,
+                flush=True,
+            )
+    bar.close()
+    return seconds, failures
+
+
+_ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 # A Markdown link or image target: ](target) with no scheme, no leading / or #.
 _RELATIVE_LINK = re.compile(r"(\]\()(?![a-zA-Z][a-zA-Z0-9+.-]*:|/|#)([^)\s]+)(\))")

@@ -13,6 +13,11 @@ from collections.abc import Callable, Iterable, Sequence
 import jax
 import matplotlib
 
+# Importing jaxmotion switches on JAX's persistent compilation cache (jaxmotion/_cache.py) for every study, the
+# jaxmirror ones too: studies run in their own processes share compiled programs through it, and a second run
+# of the main job skips the compilations.
+import jaxmotion  # noqa: F401
+
 matplotlib.use("Agg")
 
 from tqdm.auto import tqdm  # noqa: E402

@@ -14,7 +14,8 @@ system uses 3 points of the curve (first, middle, last) and only runs in the n =
 does not enter it), so its C is whatever the start gave. Above 10 points the least squares is started from
 its own fit (4 starts) to 10 of the points, then refined on all of them (at most 64 steps); the calibration
 starts from the least squares (at most 128 steps). Noise-free cells report one trial (all are the same); the
-200-point cells other than the goal's run `LARGE_TRIALS`, the others `TRIALS` (`summary.json` has the counts).
+200-point cells other than the goal's off the axis run `LARGE_TRIALS`, the others `TRIALS` (`summary.json` has
+the counts).
 
 The goal, part one: the calibration's spread beside the bound for one curve of 200 points at 0.5 px
 (`efficiency.csv`). Part two: the bound for K = 1 … 32 curves, and the points per curve at which A, B, C have
@@ -51,8 +52,9 @@ METHODS = ("three_point", "least_squares", "calibration")
 GOAL_SIGMA = 0.5
 GOAL_LAYOUT = (1, 200)
 TRIALS = 50  # --full: the paper-grade run
-# The default run: fewer trials, three noise levels and scene sizes, no verification at 10⁴–10⁵ points. The
-# goal cell's ratio to the bound then has a 95 % half-width of about ±0.4 instead of ±0.2.
+# The default run: fewer trials, three noise levels, two scene sizes (3 and 200 points: each size is a
+# compilation of the solvers, about 30 s), a sweep over 1, 4 and 16 curves, no verification at 10⁴–10⁵
+# points. The goal cell's ratio to the bound then has a 95 % half-width of about ±0.4 instead of ±0.2.
 DEFAULT_TRIALS, DEFAULT_LARGE_TRIALS = 12, 3
 DEFAULT_NOISE_PX = (0.0, 0.5, 2.0)
 # Trials of the 200-point cells other than the goal's: their least squares (an SVD of an 800 × 203 Jacobian
@@ -67,7 +69,8 @@ CALIBRATION_STEPS = 128
 CHUNK = 25  # points per Fisher-information chunk: one compilation serves every scene size of the sweep
 BATCH = 40  # chunks per call for large scenes
 RADII = 32
-SWEEP_CURVES = (1, 2, 4, 8, 16, 32)
+SWEEP_CURVES = (1, 2, 4, 8, 16, 32)  # --full; the default run sweeps DEFAULT_SWEEP_CURVES
+DEFAULT_SWEEP_CURVES = (1, 4, 16)
 SWEEP_POINTS = 100  # per curve, from which the points needed follow by the 1/√n law (then checked)
 MAX_POINTS_PER_CURVE = 25_000  # beyond this the sweep only extrapolates
 VERIFY_TRIALS = {"abc": 20, "both": 5}  # calibration trials at each goal's configuration (10⁴, 10⁵ points)
@@ -244,10 +247,14 @@ def _clean_pixels(camera, mirror, scene):
     return jax.vmap(camera.metric_to_pixel)(projection.image_points), radii
 
 
-def _trial_count(layout, sigma, trials, large_trials):
+def _trial_count(layout, sigma, off_axis, trials, large_trials):
     if sigma == 0:
         return 1  # noise-free: every trial is the same
-    if layout[0] * layout[1] < LARGE or (layout, sigma) == (GOAL_LAYOUT, GOAL_SIGMA):
+    if layout[0] * layout[1] < LARGE:
+        return trials
+    # On the axis one curve does not determine the conic (no method converges there): its goal cell shows
+    # that with `large_trials`, and the trials go where the spread can be compared with the bound.
+    if (layout, sigma) == (GOAL_LAYOUT, GOAL_SIGMA) and off_axis:
         return trials
     return large_trials
 
@@ -260,7 +267,7 @@ def _noise_study(layouts, noise, trials, large_trials, seed):
         camera, mirror = rigs.rig(name, off_axis=off_axis)
         scene = _curves(count, per_curve)
         clean, radii = _clean_pixels(camera, mirror, scene)
-        count_here = _trial_count((count, per_curve), sigma, trials, large_trials)
+        count_here = _trial_count((count, per_curve), sigma, off_axis, trials, large_trials)
         key, sub = jax.random.split(key)
         # small scenes always run `trials` (one vmapped compilation); the σ = 0 rows report one of them
         runs = count_here if scene.shape[0] >= LARGE else trials
@@ -445,7 +452,7 @@ def main(argv=None):
         "--large-trials",
         type=int,
         default=None,
-        help=f"trials of the 200-point cells other than the goal's (default {DEFAULT_LARGE_TRIALS}, "
+        help=f"trials of the 200-point cells other than the goal's off the axis (default {DEFAULT_LARGE_TRIALS}, "
         f"{LARGE_TRIALS} with --full)",
     )
     args = parse(p, argv)
@@ -458,7 +465,7 @@ def main(argv=None):
         if quick
         else [(1, 3), (1, 10), (1, 50), GOAL_LAYOUT, (4, 50)]
         if full
-        else [(1, 3), (1, 10), GOAL_LAYOUT]
+        else [(1, 3), GOAL_LAYOUT]
     )
     started = time.perf_counter()
 
@@ -467,7 +474,8 @@ def main(argv=None):
     efficiency = _efficiency(rows) if GOAL_LAYOUT in layouts else []
     if efficiency:
         write_csv(args.out / "efficiency.csv", efficiency)
-    sweep, best = _sweep((1, 4) if quick else SWEEP_CURVES, 0 if quick else MAX_POINTS_PER_CURVE)
+    sweep_curves = (1, 4) if quick else SWEEP_CURVES if full else DEFAULT_SWEEP_CURVES
+    sweep, best = _sweep(sweep_curves, 0 if quick else MAX_POINTS_PER_CURVE)
     write_csv(args.out / "bound_sweep.csv", sweep)
     verification = []
     if full:
@@ -480,7 +488,7 @@ def main(argv=None):
     summary = {
         "trials_per_cell": {
             "default": trials,
-            f"{LARGE}-point cells other than one curve at {GOAL_SIGMA} px": large_trials,
+            f"{LARGE}-point cells other than one curve at {GOAL_SIGMA} px off the axis": large_trials,
             "sigma 0 (noise-free, deterministic)": 1,
         },
         "efficiency_one_curve_200_points_0.5px": efficiency,

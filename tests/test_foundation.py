@@ -83,6 +83,8 @@ def test_mocap_dir_override_and_clear_error(tmp_path, monkeypatch):
 def test_every_experiment_module_is_registered():
     modules = {p.stem for p in (REPO / "experiments").glob("*.py") if not p.stem.startswith("_")}
     assert modules == set(experiments.EXPERIMENTS)
+    # the start order names each study once
+    assert sorted(experiments.LONGEST_FIRST) == sorted(experiments.EXPERIMENTS)
 
 
 @pytest.mark.parametrize("name", experiments.EXPERIMENTS)
