@@ -87,22 +87,48 @@ class _Scaling(eqx.Module):
         return jnp.concatenate([local, (theta[3:] - self.origin[3:]) / self._units()])
 
 
-def _reprojection(theta, camera: Camera, conic: Conic, scene_points, names, projection_options):
-    """Predicted pixels (n, 2) and visibility (n,) for the physical parameters `theta`."""
+def _reprojection_of(theta, camera: Camera, conic: Conic, scene_points, names, projection_options):
+    """Predicted pixels (n, 2) and the `Projection` for the physical parameters `theta`."""
     camera, conic = _rebuild(theta, camera, conic, names)
     projection = forward_project(camera, conic, scene_points, **projection_options)
-    return jax.vmap(camera.metric_to_pixel)(projection.image_points), projection.ok
+    return jax.vmap(camera.metric_to_pixel)(projection.image_points), projection
+
+
+def _reprojection(theta, camera: Camera, conic: Conic, scene_points, names, projection_options):
+    """Predicted pixels (n, 2) and visibility (n,) for the physical parameters `theta`."""
+    predicted, projection = _reprojection_of(theta, camera, conic, scene_points, names, projection_options)
+    return predicted, projection.ok
+
+
+@eqx.filter_jit
+def _pixels_and_tangents(
+    theta, tangents, camera: Camera, conic: Conic, scene_points, names, projection_options
+):
+    """Predicted pixels (n, 2), visibility (n,), mirror points (n, 3) for the physical parameters `theta`,
+    and the pixels' derivatives along the columns of `tangents` (p, q), shape (n, 2, q), from one trace.
+
+    Every `forward_project` of `calibrate_conic` (the start, the solver's steps, the statistics) and of
+    `cramer_rao_bound` goes through this one jitted function with the same shapes, so that the program holds
+    it once (traced and compiled once), not once per use."""
+
+    def pixels(t):
+        predicted, projection = _reprojection_of(t, camera, conic, scene_points, names, projection_options)
+        return predicted, (projection.ok, projection.mirror_points)
+
+    push = lambda t: jax.jvp(pixels, (theta,), (t,), has_aux=True)
+    predicted, derivatives, (ok, mirror_points) = jax.vmap(push, in_axes=1, out_axes=(None, -1, None))(
+        tangents
+    )
+    return predicted, ok, mirror_points, derivatives
 
 
 def _jacobian(theta, camera, conic, scene_points, names, projection_options):
     """J = ∂(pixels)/∂θ, shape (2n, p), with the predicted pixels (n, 2) and visibility (n,) of one trace."""
-
-    def pixels(t):
-        predicted, ok = _reprojection(t, camera, conic, scene_points, names, projection_options)
-        return predicted.reshape(-1), (predicted, ok)
-
-    jacobian, (predicted, ok) = jax.jacfwd(pixels, has_aux=True)(theta)
-    return jacobian, predicted, ok
+    eye = jnp.eye(theta.shape[0], dtype=theta.dtype)
+    predicted, ok, _, derivatives = _pixels_and_tangents(
+        theta, eye, camera, conic, scene_points, names, projection_options
+    )
+    return derivatives.reshape(-1, theta.shape[0]), predicted, ok
 
 
 def _robust(loss: str, scale, r: Float[Array, "n 2"]) -> Float[Array, "n 2"]:
@@ -132,59 +158,82 @@ def _inverse_normal_matrix(jacobian: Float[ArrayLike, "m p"]) -> tuple[Float[Arr
     return covariance, condition
 
 
-def _levenberg_marquardt(residuals, u0, args, *, rtol, atol, max_steps):
+def _levenberg_marquardt(residuals, value_and_jacobian, u0, args, *, rtol, atol, max_steps):
     """Levenberg–Marquardt (Marquardt's diagonal damping) on `residuals(u, *args)`, written out: one
     forward-mode pass gives the residuals and their Jacobian together at each step (`p` tangents of one
     `forward_project`), where `optx.least_squares` linearises the residuals and materialises the Jacobian
     again inside its linear solves (several passes per step). Termination is optimistix's Cauchy test on the
     step and on the cost (`atol + rtol |·|`, max norm). The solution carries implicit derivatives with respect
     to `args` (forward and reverse mode) through the optimality condition `Jᵀr = 0`, as optimistix's
-    `ImplicitAdjoint` gives them. Returns the solution, an `optx.RESULTS` and the steps taken."""
-
-    def value_and_jacobian(u, args):
-        jacobian, r = jax.jacfwd(lambda v: (residuals(v, *args),) * 2, has_aux=True)(u)
-        return r, jacobian
+    `ImplicitAdjoint` gives them. `args[0]` holds one observation per residual. Returns the solution, an
+    `optx.RESULTS` and the steps taken."""
 
     def solve(args):
         args = jax.lax.stop_gradient(args)
-        r, jacobian = value_and_jacobian(u0, args)
         p = u0.shape[0]
+        m = args[0].size  # a residual per observed coordinate
 
+        # One evaluation of the residuals and their Jacobian per iteration, at `trial`: the first iteration
+        # evaluates the start (and counts no step), the others a step. The evaluation (a `forward_project`
+        # with its Jacobian) then appears once in the program instead of twice (start and step), which halves
+        # what is traced and compiled; the arithmetic is the same.
         def step(state):
-            u, r, jacobian, damping, k, converged = state
+            u, r, jacobian, damping, k, converged, started, trial, delta = state
+            r_new, jacobian_new = value_and_jacobian(trial, *args)
+            cost, cost_new = 0.5 * jnp.sum(r * r), 0.5 * jnp.sum(r_new * r_new)
+            better = jnp.isfinite(cost_new) & (cost_new <= cost)
+            small_step = jnp.max(jnp.abs(delta) / (atol + rtol * jnp.abs(trial))) < 1
+            small_change = jnp.abs(cost - cost_new) < atol + rtol * cost
+            accept = better | ~started
+            keep = lambda new, old: jnp.where(accept, new, old)
+            u, r, jacobian = keep(trial, u), keep(r_new, r), keep(jacobian_new, jacobian)
+            damping = jnp.where(
+                started, jnp.where(better, jnp.maximum(damping / 3, 1e-12), damping * 4), damping
+            )
+            converged = started & better & small_step & small_change
+            # the next trial step from the kept point
             gram = jacobian.T @ jacobian
             lhs = gram + damping * jnp.diag(jnp.diagonal(gram)) + tiny(gram) * jnp.eye(p)
             delta = -jnp.linalg.solve(lhs, jacobian.T @ r)
-            u_new = u + delta
-            r_new, jacobian_new = value_and_jacobian(u_new, args)
-            cost, cost_new = 0.5 * jnp.sum(r * r), 0.5 * jnp.sum(r_new * r_new)
-            better = jnp.isfinite(cost_new) & (cost_new <= cost)
-            small_step = jnp.max(jnp.abs(delta) / (atol + rtol * jnp.abs(u_new))) < 1
-            small_change = jnp.abs(cost - cost_new) < atol + rtol * cost
-            keep = lambda new, old: jnp.where(better, new, old)
-            return (
-                keep(u_new, u),
-                keep(r_new, r),
-                keep(jacobian_new, jacobian),
-                jnp.where(better, jnp.maximum(damping / 3, 1e-12), damping * 4),
-                k + 1,
-                better & small_step & small_change,
-            )
+            return u, r, jacobian, damping, k + started, converged, jnp.asarray(True), u + delta, delta
 
-        keep_going = lambda state: ~state[5] & (state[4] < max_steps)
-        init = (u0, r, jacobian, jnp.asarray(1e-3, u0.dtype), jnp.asarray(0), jnp.asarray(False))
-        u, _, _, _, k, converged = jax.lax.while_loop(keep_going, step, init)
+        keep_going = lambda state: ~state[6] | (~state[5] & (state[4] < max_steps))
+        init = (
+            u0,
+            jnp.zeros(m, u0.dtype),
+            jnp.zeros((m, p), u0.dtype),
+            jnp.asarray(1e-3, u0.dtype),
+            jnp.asarray(0),
+            jnp.asarray(False),
+            jnp.asarray(False),
+            u0,
+            jnp.zeros_like(u0),
+        )
+        u, _, _, _, k, converged, _, _, _ = jax.lax.while_loop(keep_going, step, init)
         return u, k, converged
 
     u, k, converged = solve(args)
 
-    def optimality(u):
+    def optimality(u, args):
         return jax.grad(lambda v: 0.5 * jnp.sum(residuals(v, *args) ** 2))(u)
 
-    def tangent_solve(linear, b):
-        return jnp.linalg.solve(jax.jacfwd(linear)(b), b)
+    # The solution's implicit derivatives, dx = −(∂g/∂u)⁻¹ ∂g/∂args dargs for the optimality condition
+    # g = Jᵀr = 0 (what `lax.custom_root` gives), by a `custom_jvp` whose rule is traced only when the
+    # solution is differentiated: `custom_root` would trace g (a reverse pass through `forward_project`) and
+    # its linearisation (a second-order one) into every program, differentiated or not.
+    @jax.custom_jvp
+    def implicit(u, args):
+        return u
 
-    u = jax.lax.custom_root(optimality, jax.lax.stop_gradient(u), lambda _, x: x, tangent_solve)
+    def implicit_jvp(primals, tangents):
+        u, args = primals
+        _, d_args = tangents
+        _, rhs = jax.jvp(lambda a: optimality(u, a), (args,), (d_args,))
+        linear = jax.linearize(lambda v: optimality(v, args), u)[1]
+        return u, -jnp.linalg.solve(jax.jacfwd(linear)(rhs), rhs)
+
+    implicit.defjvp(implicit_jvp)
+    u = implicit(jax.lax.stop_gradient(u), args)
     result = optx.RESULTS.where(converged, optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached)
     return u, result, k
 
@@ -308,8 +357,11 @@ def calibrate_conic(
         raise ValueError(f"calibrate_conic: {n} points give {2 * n} residuals for {p} parameters {names}")
     options = {"grid": grid}
     theta0 = _physical(camera, init, names)
-    start = forward_project(*jax.lax.stop_gradient((camera, init, scene_points)), **options)
-    frame = CentredFrame.of(start.mirror_points, camera.centre)
+    eye = jnp.eye(p, dtype=theta0.dtype)
+    _, _, start, _ = _pixels_and_tangents(
+        *jax.lax.stop_gradient((theta0, eye, camera, init, scene_points)), names, options
+    )
+    frame = CentredFrame.of(start, camera.centre)
     scaling = jax.lax.stop_gradient(_Scaling(frame, camera.focal_length, theta0, names))
 
     context = jax.lax.stop_gradient((scaling, camera, init, finite))
@@ -355,11 +407,27 @@ def calibrate_conic(
 
     u0 = scaling.from_physical(theta0)
     if type(solver) is optx.LevenbergMarquardt and solver.norm is optx.max_norm:
-        residuals = lambda u, observed, scene: raw(u, observed, scene, context)[0]
+        # (the context is an argument: the implicit derivatives' rule may close over no tracer)
+        residuals = lambda u, observed, scene, context: raw(u, observed, scene, context)[0]
+
+        def value_and_jacobian(u, observed, scene, context):
+            # `raw` and its Jacobian with respect to u (what jacfwd of `raw` computes, the same arithmetic),
+            # through `_pixels_and_tangents` with the tangents of θ(u)
+            scaling, camera, init, finite = context
+            tangents = jax.jacfwd(scaling.to_physical)(u)
+            predicted, ok, _, derivatives = _pixels_and_tangents(
+                scaling.to_physical(u), tangents, camera, init, scene, names, options
+            )
+            ok = ok & finite
+            post = lambda q: _robust(loss, loss_scale, jnp.where(ok[:, None], q - observed, 0.0)).reshape(-1)
+            push = lambda d: jax.jvp(post, (predicted,), (d,))
+            return jax.vmap(push, in_axes=-1, out_axes=(None, -1))(derivatives)
+
         value, solver_result, num_steps = _levenberg_marquardt(
             residuals,
+            value_and_jacobian,
             u0,
-            (image_points, scene_points),
+            (image_points, scene_points, context),
             rtol=solver.rtol,
             atol=solver.atol,
             max_steps=max_steps,
