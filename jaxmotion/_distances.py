@@ -739,7 +739,12 @@ def _momentum_rows(pa, la, theta, pb, lb, *, dt):
     zeroed there before the arithmetic (the double `where`), so gradients at the other pairs stay finite."""
     pa, la, pb, lb = (x.astype(dt) for x in (pa, la, pb, lb))
     known = jnp.ones((pa.shape[0], pb.shape[0]), bool)
-    if theta is not None:
+    if isinstance(theta, tuple):
+        # The rotation given as (cos θ, sin θ), e.g. `_rotation`'s, without trigonometry per pair.
+        c, s = (x.astype(dt) for x in theta)
+        known = jnp.isfinite(c) & jnp.isfinite(s)
+        c, s = jnp.where(known, c, 1), jnp.where(known, s, 0)
+    elif theta is not None:
         theta = theta.astype(dt)
         known = jnp.isfinite(theta)
         theta = jnp.where(known, theta, 0)

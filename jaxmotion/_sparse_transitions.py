@@ -177,21 +177,21 @@ def _halo_tile(
     """One tile with its halo: everything the minima and the picks need, computed once."""
     cos_term, sin_term, height, frame_a, frame_b = _cross_terms(ta, tb, w, k, dt)
     d = jnp.sqrt(_combine(ta.spread, tb.spread, cos_term, sin_term, height))
-    theta = safe_atan2(sin_term, cos_term)
-    out = dict(
-        point_cloud=d, cos_term=cos_term, sin_term=sin_term, theta=theta, frame_a=frame_a, frame_b=frame_b
-    )
+    out = dict(point_cloud=d, cos_term=cos_term, sin_term=sin_term, frame_a=frame_a, frame_b=frame_b)
     # Momenta are computed whatever the metric: the thresholds stay run-time values, so that one compilation
-    # serves every metric and configuration.
-    rotation = theta if heading_invariant else None
+    # serves every metric and configuration. The pair's rotation is taken as (cos θ, sin θ) = (a, b) / |(a, b)|,
+    # without trigonometry per pair (θ itself is formed only for the transitions kept, in `_pick`): atan2, cos
+    # and sin of every pair were two thirds of the kernel's time.
+    rotation = _rotation(cos_term, sin_term)[1:] if heading_invariant else None
     out["linear"], out["angular"] = _momentum_rows(
         ea.linear, ea.angular, rotation, eb.linear, eb.angular, dt=dt
     )
     if symmetric and heading_invariant:
         # The transposed view (B's windows leaving, A's arriving, the inverse motion −θ), computed directly as
         # the dense path's mirrored matrices are.
+        c, s = rotation
         out["linear_t"], out["angular_t"] = _momentum_rows(
-            eb.linear, eb.angular, -theta.T, ea.linear, ea.angular, dt=dt
+            eb.linear, eb.angular, (c.T, -s.T), ea.linear, ea.angular, dt=dt
         )
     elif symmetric:
         # Raw distances are symmetric, bit for bit.
@@ -235,12 +235,13 @@ def _allowed(ea: _Extra, eb: _Extra, first_r, first_c, rows, cols, k):
     return ea.leaves[1:-1, None] & eb.arrives[None, 1:-1] & ~near, i, j
 
 
-def _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile):
+def _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile, transposed):
     """The kept entries of a tile centre, padded to `per_tile`; their count, and the most in one row.
 
     Two stages of `top_k` on the entries' indices as float32 keys (exact below 2^24): each row's first
     `per_row` kept columns, then the first `per_tile` of those. A flat `top_k` over the tile costs several
     times more; `jnp.nonzero`'s cumsum 20 times more on a CPU, and XLA's CPU `top_k` of integer keys sorts.
+    The floor motion (θ and the translation) is formed for the picked entries only.
     """
     n, m = keep.shape
     row_counts = jnp.sum(keep, axis=1, dtype=jnp.int32)
@@ -252,6 +253,8 @@ def _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile)
     picked = {name: x[1:-1, 1:-1][r, c] for name, x in fields.items()}
     ct, st = cos_term[1:-1, 1:-1][r, c], sin_term[1:-1, 1:-1][r, c]
     _, cos, sin = _rotation(ct, st)
+    # The transposed view's θ is minus the tile's (as the dense path mirrors it), not atan2 of the negated sine.
+    picked["theta"] = -safe_atan2(-st, ct) if transposed else safe_atan2(st, ct)
     (local_p, origin_p), (local_q, origin_q) = at_p, at_q
     lp, lq = local_p[1:-1][r], local_q[1:-1][c]
     x0, z0 = _shift(
@@ -272,6 +275,7 @@ def _sparse_rows(
     eb: _Extra,
     w: _Weights,
     tau,
+    pairs,
     *,
     k,
     rows,
@@ -279,17 +283,14 @@ def _sparse_rows(
     dt,
     heading_invariant,
     symmetric,
-    capacity,
     per_tile,
     per_row,
 ):
-    """A device's row block against all of B, tile by tile, appending each tile's transitions to a buffer.
+    """A device's row block against B on a chunk of tiles `pairs` (row tile, column tile; `-1` pads the chunk).
 
-    Returns the buffer (`capacity + per_tile` slots, the first `count` filled when `count <= capacity`), the
-    total `count` and the most transitions of one tile and of one tile row, all exact even when some did not
-    fit, so that a rerun can size the buffers."""
-    row_tiles = (a.spread.shape[0] - 2) // rows
-    col_tiles = (b.spread.shape[0] - 2) // cols
+    Returns, per tile and view (the tile, and its transpose when `symmetric`), its transitions in `per_tile`
+    slots (the first `count` filled when `count <= per_tile`), `count` and the most transitions of one row of
+    the view, exact even when some did not fit, so that the chunk can be run again with larger slots."""
     halo = functools.partial(
         _halo_tile, w=w, k=k, dt=dt, heading_invariant=heading_invariant, symmetric=symmetric
     )
@@ -310,63 +311,56 @@ def _sparse_rows(
             r0, c0 = c0, r0
             d = t["point_cloud"].T
             lin, ang = t["linear_t"], t["angular_t"]
-            theta, cos_term, sin_term = -t["theta"].T, t["cos_term"].T, -t["sin_term"].T
+            cos_term, sin_term = t["cos_term"].T, -t["sin_term"].T
             at_p, at_q = t["frame_b"], t["frame_a"]
         else:
             d, lin, ang = t["point_cloud"], t["linear"], t["angular"]
-            theta, cos_term, sin_term = t["theta"], t["cos_term"], t["sin_term"]
+            cos_term, sin_term = t["cos_term"], t["sin_term"]
             at_p, at_q = t["frame_a"], t["frame_b"]
         n, m = d.shape[0] - 2, d.shape[1] - 2
         s = _score(d, lin, ang, tau, dt)
         allowed, i, j = _allowed(xa, xb, r0, c0, n, m, k)
         keep = _minima(s, xa.clip, xb.clip, n, m) & (s[1:-1, 1:-1] <= 1) & allowed
-        fields = dict(point_cloud=d, linear=lin, angular=ang, score=s, theta=theta)
-        return _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile)
+        fields = dict(point_cloud=d, linear=lin, angular=ang, score=s)
+        return _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile, transposed)
 
-    def append(carry, found, keep=True):
-        buffer, count, most = carry
+    def emit(found, keep):
         (n, row_most), i, j, picked = found
-        n = jnp.where(keep, n, 0)
-        new = dict(
+        out = dict(
             i=i.astype(jnp.int32), j=j.astype(jnp.int32), **{f: picked[f].astype(dt) for f in _FLOAT_FIELDS}
         )
-        at = jnp.minimum(count, capacity)
-        buffer = {f: lax.dynamic_update_slice_in_dim(buffer[f], new[f], at, 0) for f in buffer}
-        return buffer, count + n, jnp.maximum(most, jnp.stack([n, jnp.where(keep, row_most, 0)]))
+        return out, jnp.where(keep, n, 0), jnp.where(keep, row_most, 0)
 
-    def step(carry, pair):
+    def step(_, pair):
         # Materialised in a conditional's branch: the halo tile feeds eight neighbour comparisons and the picks,
-        # and fused into each XLA would recompute it.
+        # and fused into each XLA would recompute it. Padding pairs (`-1`) skip the tile and find nothing.
+        real = pair[0] >= 0
         t, xa, xb = lax.cond(
-            pair[0] >= 0, tile, lambda p: jax.tree.map(jnp.zeros_like, jax.eval_shape(tile, p)), pair
+            real, tile, lambda p: jax.tree.map(jnp.zeros_like, jax.eval_shape(tile, p)), pair
         )
         r0, c0 = first_row + pair[0] * rows, pair[1] * cols
         if not symmetric:
-            return append(carry, view(t, xa, xb, r0, c0, False)), None
-        # A diagonal tile gives its entries once, from the transposed view: the dense kernel writes a diagonal
-        # tile's transpose over it, so its values (to the last bit) are those of the transposed tile.
-        carry = append(carry, view(t, xa, xb, r0, c0, False), pair[0] != pair[1])
-        return append(carry, view(t, xa, xb, r0, c0, True)), None
+            out = [emit(view(t, xa, xb, r0, c0, False), real)]
+        else:
+            # A diagonal tile gives its entries once, from the transposed view: the dense kernel writes a
+            # diagonal tile's transpose over it, so its values (to the last bit) are those of the transposed
+            # tile.
+            out = [
+                emit(view(t, xa, xb, r0, c0, False), real & (pair[0] != pair[1])),
+                emit(view(t, xa, xb, r0, c0, True), real),
+            ]
+        return None, jax.tree.map(lambda *x: jnp.stack(x), *out)
 
-    if symmetric:
-        pairs = [(r, c) for r in range(row_tiles) for c in range(r, col_tiles)]
-    else:
-        pairs = [(r, c) for r in range(row_tiles) for c in range(col_tiles)]
-    size = capacity + per_tile
-    buffer = {f: jnp.zeros((size,), jnp.int32) for f in _INT_FIELDS} | {
-        f: jnp.zeros((size,), dt) for f in _FLOAT_FIELDS
-    }
-    carry = (buffer, jnp.zeros((), jnp.int32), jnp.zeros((2,), jnp.int32))
-    buffer, count, most = lax.scan(step, carry, jnp.asarray(pairs, dtype=jnp.int32))[0]
-    return buffer, count, most
+    return lax.scan(step, None, pairs)[1]  # each leaf (chunk, views, ...)
 
 
 @eqx.filter_jit
-def _buffers(
+def _chunk(
     positions,
     extra_a,
     extra_b,
     tau,
+    pairs,
     *,
     window,
     joint_weights,
@@ -374,10 +368,11 @@ def _buffers(
     tile,
     mesh,
     heading_invariant,
-    capacity,
     per_tile,
     per_row,
 ):
+    """One chunk of tiles, on every device: `_sparse_rows` after `_setup` (O(frames) work per call, against
+    O(chunk · tile²) in the tiles)."""
     s = _setup(positions, None, window, joint_weights, None, dtype, tile, mesh, dense=False)
     devices = device_count(mesh)
     per_device = s["a"].spread.shape[1] - 2
@@ -390,11 +385,10 @@ def _buffers(
         dt=s["dt"],
         heading_invariant=heading_invariant,
         symmetric=s["symmetric"],
-        capacity=capacity,
         per_tile=per_tile,
         per_row=per_row,
     )
-    return map_row_blocks(kernel, mesh, (s["a"], extra_a, s["firsts"]), (s["b"], extra_b, s["w"], tau))
+    return map_row_blocks(kernel, mesh, (s["a"], extra_a, s["firsts"]), (s["b"], extra_b, s["w"], tau, pairs))
 
 
 def _host(x) -> np.ndarray:
@@ -436,7 +430,9 @@ def sparse_transitions(
     dtype=jnp.float32,
     tile: int = 600,
     mesh: Mesh | None = None,
-    capacity: int | None = None,
+    chunk: int = 64,
+    per_tile: int = 1024,
+    per_row: int = 8,
 ) -> TransitionSet:
     """The transitions `transition_mask(transition_database(...), thresholds)` marks, without a W × W matrix.
 
@@ -452,8 +448,12 @@ def sparse_transitions(
     - `tile`: windows per tile side (memory O(tile²)).
     - `mesh`: a `jax.sharding.Mesh`: windows leaving are split into one contiguous block per device (across
         processes too, after `jax.distributed.initialize()`); the result is the same, gathered on every host.
-    - `capacity`: transitions the buffer holds per device (default: 8 per window). When more are found, the
-        kernel runs again with a buffer of the exact size (it counts what it could not keep).
+    - `chunk`: tiles per compiled call. The tile loop runs on the host in chunks of tiles (one compilation,
+        fixed shapes), each chunk's transitions copied out into host buffers that grow, so the transitions'
+        number never makes a finished tile run again.
+    - `per_tile`, `per_row`: the slots a tile (and one of its rows) has for its transitions to start with. A
+        chunk with a tile that finds more (the kernel counts what it could not keep) runs again, that chunk
+        alone, with slots sized from the counts, which the chunks after it keep.
 
     **Returns:**
 
@@ -479,14 +479,20 @@ def sparse_transitions(
     per_device, col_count = rows * -(-n // (rows * devices)), cols * -(-n // cols)
     extra = lambda count: _Extra(**_window_fields(frames, k, count, 1, p, ell))
     extra_a, extra_b = extra(devices * per_device), extra(col_count)
-    windows = sum(f - k + 1 for f in frames)
-    capacity = -(-8 * windows // devices) if capacity is None else capacity
-    if not isinstance(capacity, int) or capacity < 1:
-        raise ValueError(f"sparse_transitions: `capacity` must be a positive int, got {capacity!r}")
-    per_row = min(8, cols)
-    per_tile = min(1024, rows * per_row)
+    for name, value in (("chunk", chunk), ("per_tile", per_tile), ("per_row", per_row)):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"sparse_transitions: `{name}` must be a positive int, got {value!r}")
+    per_row = min(per_row, cols)
+    per_tile = min(per_tile, rows * per_row)
+    row_tiles, col_tiles = per_device // rows, col_count // cols
+    if devices == 1 and rows == cols:  # `_setup`'s symmetric case: the tiles on and above the diagonal
+        pairs = [(r, c) for r in range(row_tiles) for c in range(r, col_tiles)]
+    else:
+        pairs = [(r, c) for r in range(row_tiles) for c in range(col_tiles)]
+    chunk = min(chunk, len(pairs))
+    pairs = np.asarray(pairs + [(-1, -1)] * (-len(pairs) % chunk), dtype=np.int32).reshape(-1, chunk, 2)
     run = functools.partial(
-        _buffers,
+        _chunk,
         jnp.asarray(x),
         extra_a,
         extra_b,
@@ -498,17 +504,39 @@ def sparse_transitions(
         mesh=mesh,
         heading_invariant=heading_invariant,
     )
-    while True:
-        buffer, count, most = run(capacity=capacity, per_tile=per_tile, per_row=per_row)
-        count, most = _host(count), _host(most).max(axis=0)
-        if count.max() <= capacity and most[0] <= per_tile and most[1] <= per_row:
-            break
-        # Sized from the exact counts; powers of two so that reruns of similar libraries share compilations.
-        grow = lambda size, need: max(size, 1 << int(need - 1).bit_length())
-        capacity, per_row = grow(capacity, count.max()), min(grow(per_row, most[1]), cols)
-        per_tile = min(grow(per_tile, most[0]), rows * per_row)
-    buffer = {name: _host(v) for name, v in buffer.items()}
-    found = {name: np.concatenate([v[d, : count[d]] for d in range(devices)]) for name, v in buffer.items()}
+    grow = lambda size, need: max(size, 1 << int(need - 1).bit_length())
+    parts = {name: [] for name in _INT_FIELDS + _FLOAT_FIELDS}
+
+    def collect(out, slots):
+        """Copies a chunk's transitions to the host; False (and nothing copied) if some did not fit."""
+        nonlocal per_tile, per_row
+        out, count, most = out
+        count, most = _host(count), _host(most)  # (devices, chunk, views)
+        if count.max() > slots[0] or most.max() > slots[1]:
+            # Sized from the exact counts; powers of two so that similar libraries share compilations.
+            per_row = min(grow(per_row, int(most.max())), cols)
+            per_tile = min(grow(per_tile, int(count.max())), rows * per_row)
+            return False
+        filled = np.arange(slots[0]) < count[..., None]
+        for name in parts:
+            parts[name].append(_host(out[name])[filled])
+        return True
+
+    # One chunk in flight while the previous one is copied out (JAX dispatches asynchronously).
+    pending = None
+    for block in [*pairs, None]:
+        ahead = (
+            None
+            if block is None
+            else (block, (per_tile, per_row), run(block, per_tile=per_tile, per_row=per_row))
+        )
+        if pending is not None:
+            done, slots, out = pending
+            while not collect(out, slots):
+                slots = (per_tile, per_row)
+                out = run(done, per_tile=per_tile, per_row=per_row)
+        pending = ahead
+    found = {name: np.concatenate(v) for name, v in parts.items()}
     clip, start, _ = window_layout(frames, k)
     offsets = np.concatenate([[0], np.cumsum(frames)])
     # Concatenated window w of clip c is database window w − c (k − 1): each earlier clip boundary drops the

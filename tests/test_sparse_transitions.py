@@ -65,14 +65,32 @@ def test_equal_to_the_dense_path_for_every_metric(clips):
 
 def test_float32_raw_momenta_and_a_buffer_too_small(clips):
     # The default float32 and one tile (the dense kernel's too, so the same rounding); momenta as recorded. The
-    # buffer starts with room for one transition: the kernel counts what it could not keep and runs again.
+    # tiles start with room for one transition: the kernel counts what it could not keep and runs that chunk
+    # again with larger slots.
     database = jaxmotion.transition_database(*clips, window=K, heading_invariant=False)
     for metric in ("point_cloud", "hybrid"):
         pairs, fields = dense(database, METRICS[metric])
         sparse = jaxmotion.sparse_transitions(
-            *clips, METRICS[metric], window=K, heading_invariant=False, capacity=1
+            *clips, METRICS[metric], window=K, heading_invariant=False, per_tile=1, per_row=1
         )
         check(sparse, pairs, fields, 2e-5)
+
+
+def test_overflowing_chunks_are_run_again_alone(clips):
+    # Tiles of 48 windows in chunks of 5 tiles (the last one padded), one slot per tile and row to start with:
+    # the first chunk overflows and runs again, the chunks after it start with its sizes; every chunk's
+    # transitions are kept once, so the set is the dense path's (float64, every metric).
+    database = jaxmotion.transition_database(*clips, window=K, dtype=jnp.float64)
+    # The kernels tile the concatenated windows, those straddling two clips included.
+    tiles = -(-(sum(len(x) for x in clips[0]) - K + 1) // 48)
+    assert tiles * (tiles + 1) // 2 % 5, "the last chunk should be padded"
+    for thresholds in METRICS.values():
+        pairs, fields = dense(database, thresholds)
+        sparse = jaxmotion.sparse_transitions(
+            *clips, thresholds, window=K, dtype=jnp.float64, tile=48, chunk=5, per_tile=1, per_row=1
+        )
+        check(sparse, pairs, fields, 1e-9)
+        assert len(np.unique(sparse.pairs, axis=0)) == sparse.num_transitions
 
 
 def test_bad_input_names_the_parameter(clips):
