@@ -731,16 +731,20 @@ def point_cloud_candidates(
     return Candidates(distance, index, alignment)
 
 
-def _momentum_rows(pa, la, theta, pb, lb, *, dt):
+def _momentum_rows(pa, la, theta, pb, lb, *, dt, rotated_rows: bool = False):
     """Both distances for a block of rows, component by component: each output entry is formed once, in one
     fused pass, without materialising B's (rotated) vectors per pair.
+
+    `theta` is the pairs' rotation of B's vectors: angles, `(cos θ, sin θ)` (without trigonometry per pair), or
+    `None` for raw distances. `rotated_rows` rotates A's vectors (the rows) instead and measures them against
+    B's, `‖p_B[j] − R_y(θ[i, j]) p_A[i]‖` (operations in the same order, so each entry is bit for bit that of
+    the transposed call): the transposed view of a tile, in the tile's layout.
 
     A pair with a non-finite input (either momentum, or its `theta`) is NaN, and only that pair: inputs are
     zeroed there before the arithmetic (the double `where`), so gradients at the other pairs stay finite."""
     pa, la, pb, lb = (x.astype(dt) for x in (pa, la, pb, lb))
     known = jnp.ones((pa.shape[0], pb.shape[0]), bool)
     if isinstance(theta, tuple):
-        # The rotation given as (cos θ, sin θ), e.g. `_rotation`'s, without trigonometry per pair.
         c, s = (x.astype(dt) for x in theta)
         known = jnp.isfinite(c) & jnp.isfinite(s)
         c, s = jnp.where(known, c, 1), jnp.where(known, s, 0)
@@ -750,15 +754,16 @@ def _momentum_rows(pa, la, theta, pb, lb, *, dt):
         theta = jnp.where(known, theta, 0)
         c, s = jnp.cos(theta), jnp.sin(theta)
 
-    def distance(x, y):
-        finite_x, finite_y = jnp.all(jnp.isfinite(x), axis=1), jnp.all(jnp.isfinite(y), axis=1)
-        x, y = jnp.where(finite_x[:, None], x, 0), jnp.where(finite_y[:, None], y, 0)
-        (xx, xy, xz), (yx, yy, yz) = (x[:, d : d + 1] for d in range(3)), (y[None, :, d] for d in range(3))
+    def distance(r, q):
+        finite_r, finite_q = jnp.all(jnp.isfinite(r), axis=1), jnp.all(jnp.isfinite(q), axis=1)
+        r, q = jnp.where(finite_r[:, None], r, 0), jnp.where(finite_q[:, None], q, 0)
+        rows, cols = (r[:, d : d + 1] for d in range(3)), (q[None, :, d] for d in range(3))
+        (xx, xy, xz), (yx, yy, yz) = (cols, rows) if rotated_rows else (rows, cols)
         if theta is not None:
             yx, yz = c * yx + s * yz, c * yz - s * yx
         # The difference is formed before squaring: no cancellation between |x|² and |y|² near a match.
         d = safe_sqrt((xx - yx) ** 2 + (xy - yy) ** 2 + (xz - yz) ** 2)
-        return jnp.where(known & finite_x[:, None] & finite_y[None, :], d, jnp.nan)
+        return jnp.where(known & finite_r[:, None] & finite_q[None, :], d, jnp.nan)
 
     return distance(pa, pb), distance(la, lb)
 

@@ -188,14 +188,14 @@ def _halo_tile(
     )
     if symmetric and heading_invariant:
         # The transposed view (B's windows leaving, A's arriving, the inverse motion −θ), computed directly as
-        # the dense path's mirrored matrices are.
+        # the dense path's mirrored matrices are, but in the tile's layout (no transposed copy).
         c, s = rotation
         out["linear_t"], out["angular_t"] = _momentum_rows(
-            eb.linear, eb.angular, (c.T, -s.T), ea.linear, ea.angular, dt=dt
+            ea.linear, ea.angular, (c, -s), eb.linear, eb.angular, dt=dt, rotated_rows=True
         )
     elif symmetric:
         # Raw distances are symmetric, bit for bit.
-        out["linear_t"], out["angular_t"] = out["linear"].T, out["angular"].T
+        out["linear_t"], out["angular_t"] = out["linear"], out["angular"]
     return out
 
 
@@ -209,14 +209,22 @@ def _score(d, lin, ang, tau, dt):
     return s
 
 
-def _minima(s, clip_r, clip_c, rows, cols):
+# The tie rule of `local_minima` on the transposed matrix, read in the tile's layout: neighbour (di, dj) of the
+# transpose is (dj, di) here.
+_BEFORE_T = tuple((dj, di) for di, dj in _BEFORE)
+_AFTER_T = tuple((dj, di) for di, dj in _AFTER)
+
+
+def _minima(s, clip_r, clip_c, rows, cols, transposed=False):
     """The tile centre's local minima of `s` (halo tile `(rows + 2, cols + 2)`), `local_minima`'s rule:
     strictly below the neighbours before it in row-major order, no larger than those after it; neighbours in
-    another clip pair (or straddling windows, clip −1) are not compared."""
+    another clip pair (or straddling windows, clip −1) are not compared. `transposed`: the rule of the
+    transposed matrix (row-major order there), for a transposed view held in the tile's layout."""
     centre = s[1:-1, 1:-1]
     same_r, same_c = clip_r[1:-1], clip_c[1:-1]
     keep = (same_r >= 0)[:, None] & (same_c >= 0)[None, :]
-    for offsets, compare in ((_BEFORE, jnp.less), (_AFTER, jnp.less_equal)):
+    before, after = (_BEFORE_T, _AFTER_T) if transposed else (_BEFORE, _AFTER)
+    for offsets, compare in ((before, jnp.less), (after, jnp.less_equal)):
         for di, dj in offsets:
             neighbour = s[1 + di : 1 + di + rows, 1 + dj : 1 + dj + cols]
             valid = (clip_r[1 + di : 1 + di + rows] == same_r)[:, None] & (
@@ -226,12 +234,15 @@ def _minima(s, clip_r, clip_c, rows, cols):
     return keep
 
 
-def _allowed(ea: _Extra, eb: _Extra, first_r, first_c, rows, cols, k):
-    """`TransitionDatabase.allowed` on the tile centre (concatenated-window indices from `first_r`, `first_c`)."""
+def _allowed(ea: _Extra, eb: _Extra, first_r, first_c, rows, cols, k, transposed=False):
+    """`TransitionDatabase.allowed` on the tile centre (concatenated-window indices from `first_r`, `first_c`);
+    `transposed`: of the pairs leaving at the columns' windows and arriving on the rows'."""
     i = first_r + jnp.arange(rows)
     j = first_c + jnp.arange(cols)
     cr, cc = ea.clip[1:-1], eb.clip[1:-1]
     near = (cr[:, None] == cc[None, :]) & (jnp.abs(i[:, None] - j[None, :]) <= k)
+    if transposed:
+        return eb.leaves[None, 1:-1] & ea.arrives[1:-1, None] & ~near, i, j
     return ea.leaves[1:-1, None] & eb.arrives[None, 1:-1] & ~near, i, j
 
 
@@ -252,11 +263,17 @@ def _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile,
     r, c = flat // per_row, c.ravel()[flat]
     picked = {name: x[1:-1, 1:-1][r, c] for name, x in fields.items()}
     ct, st = cos_term[1:-1, 1:-1][r, c], sin_term[1:-1, 1:-1][r, c]
-    _, cos, sin = _rotation(ct, st)
-    # The transposed view's θ is minus the tile's (as the dense path mirrors it), not atan2 of the negated sine.
-    picked["theta"] = -safe_atan2(-st, ct) if transposed else safe_atan2(st, ct)
     (local_p, origin_p), (local_q, origin_q) = at_p, at_q
     lp, lq = local_p[1:-1][r], local_q[1:-1][c]
+    if transposed:
+        # The pair (j, i), leaving at B's window: A's window carried onto B's, the inverse motion (θ negated,
+        # not atan2 of the negated sine, as the dense path mirrors it).
+        picked["theta"] = -safe_atan2(st, ct)
+        st, lp, lq, origin_p, origin_q = -st, lq, lp, origin_q, origin_p
+        i, j, r, c = j, i, c, r
+    else:
+        picked["theta"] = safe_atan2(st, ct)
+    _, cos, sin = _rotation(ct, st)
     x0, z0 = _shift(
         cos,
         sin,
@@ -305,24 +322,28 @@ def _sparse_rows(
         return halo(ta, tb, xa, xb), xa, xb
 
     def view(t, xa, xb, r0, c0, transposed):
-        """The kept entries of the tile (or of its transpose: rows from B, columns from A)."""
-        if transposed:
-            xa, xb = xb, xa
-            r0, c0 = c0, r0
-            d = t["point_cloud"].T
-            lin, ang = t["linear_t"], t["angular_t"]
-            cos_term, sin_term = t["cos_term"].T, -t["sin_term"].T
-            at_p, at_q = t["frame_b"], t["frame_a"]
-        else:
-            d, lin, ang = t["point_cloud"], t["linear"], t["angular"]
-            cos_term, sin_term = t["cos_term"], t["sin_term"]
-            at_p, at_q = t["frame_a"], t["frame_b"]
+        """The kept entries of the tile, or of its transposed view (rows from B, columns from A) held in the
+        tile's layout."""
+        d = t["point_cloud"]
+        lin, ang = (t["linear_t"], t["angular_t"]) if transposed else (t["linear"], t["angular"])
         n, m = d.shape[0] - 2, d.shape[1] - 2
         s = _score(d, lin, ang, tau, dt)
-        allowed, i, j = _allowed(xa, xb, r0, c0, n, m, k)
-        keep = _minima(s, xa.clip, xb.clip, n, m) & (s[1:-1, 1:-1] <= 1) & allowed
+        allowed, i, j = _allowed(xa, xb, r0, c0, n, m, k, transposed)
+        keep = _minima(s, xa.clip, xb.clip, n, m, transposed) & (s[1:-1, 1:-1] <= 1) & allowed
         fields = dict(point_cloud=d, linear=lin, angular=ang, score=s)
-        return _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile, transposed)
+        return _pick(
+            keep,
+            fields,
+            i,
+            j,
+            t["cos_term"],
+            t["sin_term"],
+            t["frame_a"],
+            t["frame_b"],
+            per_row,
+            per_tile,
+            transposed,
+        )
 
     def emit(found, keep):
         (n, row_most), i, j, picked = found
