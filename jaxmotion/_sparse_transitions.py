@@ -177,21 +177,24 @@ def _halo_tile(
     """One tile with its halo: everything the minima and the picks need, computed once."""
     cos_term, sin_term, height, frame_a, frame_b = _cross_terms(ta, tb, w, k, dt)
     d = jnp.sqrt(_combine(ta.spread, tb.spread, cos_term, sin_term, height))
-    out = dict(point_cloud=d, cos_term=cos_term, sin_term=sin_term, frame_a=frame_a, frame_b=frame_b)
+    theta = safe_atan2(sin_term, cos_term)
+    out = dict(
+        point_cloud=d, cos_term=cos_term, sin_term=sin_term, theta=theta, frame_a=frame_a, frame_b=frame_b
+    )
     # Momenta are computed whatever the metric: the thresholds stay run-time values, so that one compilation
-    # serves every metric and configuration. The pair's rotation is taken as (cos θ, sin θ) = (a, b) / |(a, b)|,
-    # without trigonometry per pair (θ itself is formed only for the transitions kept, in `_pick`): atan2, cos
-    # and sin of every pair were two thirds of the kernel's time.
-    rotation = _rotation(cos_term, sin_term)[1:] if heading_invariant else None
+    # serves every metric and configuration. θ is materialised with the tile (an output of its conditional):
+    # the momenta's fusions then read one array for the rotation; given as (a, b) / |(a, b)| they read two and
+    # recompute the norm in each, which measured slower on the 2-core CPU, where these passes are bound by
+    # the memory traffic of the tile's arrays rather than by the trigonometry.
+    rotation = theta if heading_invariant else None
     out["linear"], out["angular"] = _momentum_rows(
         ea.linear, ea.angular, rotation, eb.linear, eb.angular, dt=dt
     )
     if symmetric and heading_invariant:
         # The transposed view (B's windows leaving, A's arriving, the inverse motion −θ), computed directly as
         # the dense path's mirrored matrices are, but in the tile's layout (no transposed copy).
-        c, s = rotation
         out["linear_t"], out["angular_t"] = _momentum_rows(
-            ea.linear, ea.angular, (c, -s), eb.linear, eb.angular, dt=dt, rotated_rows=True
+            ea.linear, ea.angular, -theta, eb.linear, eb.angular, dt=dt, rotated_rows=True
         )
     elif symmetric:
         # Raw distances are symmetric, bit for bit.
@@ -252,7 +255,7 @@ def _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile,
     Two stages of `top_k` on the entries' indices as float32 keys (exact below 2^24): each row's first
     `per_row` kept columns, then the first `per_tile` of those. A flat `top_k` over the tile costs several
     times more; `jnp.nonzero`'s cumsum 20 times more on a CPU, and XLA's CPU `top_k` of integer keys sorts.
-    The floor motion (θ and the translation) is formed for the picked entries only.
+    The floor translation is formed for the picked entries only.
     """
     n, m = keep.shape
     row_counts = jnp.sum(keep, axis=1, dtype=jnp.int32)
@@ -261,18 +264,16 @@ def _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile,
     slot = jnp.arange(n * per_row, dtype=jnp.float32).reshape(n, per_row)
     _, flat = lax.top_k(jnp.where(jnp.isfinite(key), -slot, -jnp.inf).ravel(), per_tile)
     r, c = flat // per_row, c.ravel()[flat]
-    picked = {name: x[1:-1, 1:-1][r, c] for name, x in fields.items()}
+    picked = {name: x[1:-1, 1:-1][r, c] for name, x in fields.items() if name != "theta"}
     ct, st = cos_term[1:-1, 1:-1][r, c], sin_term[1:-1, 1:-1][r, c]
     (local_p, origin_p), (local_q, origin_q) = at_p, at_q
     lp, lq = local_p[1:-1][r], local_q[1:-1][c]
+    picked["theta"] = -fields["theta"][1:-1, 1:-1][r, c] if transposed else fields["theta"][1:-1, 1:-1][r, c]
     if transposed:
         # The pair (j, i), leaving at B's window: A's window carried onto B's, the inverse motion (θ negated,
-        # not atan2 of the negated sine, as the dense path mirrors it).
-        picked["theta"] = -safe_atan2(st, ct)
+        # as the dense path mirrors it).
         st, lp, lq, origin_p, origin_q = -st, lq, lp, origin_q, origin_p
         i, j, r, c = j, i, c, r
-    else:
-        picked["theta"] = safe_atan2(st, ct)
     _, cos, sin = _rotation(ct, st)
     x0, z0 = _shift(
         cos,
@@ -330,7 +331,7 @@ def _sparse_rows(
         s = _score(d, lin, ang, tau, dt)
         allowed, i, j = _allowed(xa, xb, r0, c0, n, m, k, transposed)
         keep = _minima(s, xa.clip, xb.clip, n, m, transposed) & (s[1:-1, 1:-1] <= 1) & allowed
-        fields = dict(point_cloud=d, linear=lin, angular=ang, score=s)
+        fields = dict(point_cloud=d, linear=lin, angular=ang, score=s, theta=t["theta"])
         return _pick(
             keep,
             fields,
