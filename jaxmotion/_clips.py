@@ -6,8 +6,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._misc import frame_bucket, host_slice, kernel_frames, namespace, pad_frames
-from ._motion import Motion, Skeleton
+from ._misc import frame_bucket, host_slice, is_traced, kernel_frames, namespace, pad_frames
+from ._motion import Motion, Skeleton, local_translations
 from ._rotations import matrix_to_quaternion, quaternion_to_matrix, slerp
 
 
@@ -158,17 +158,34 @@ def concatenate(motions: Sequence[Motion]) -> Motion:
             raise ValueError(
                 f"concatenate: {m.name!r} is at {m.frame_rate} fps, {first.name!r} at {first.frame_rate}"
             )
+    fields = [(m.rotations, m.root_translation, m.joint_translations) for m in motions]
+    traced = is_traced(*(x for f in fields for x in f if x is not None))
+    # Concrete clips are joined on the host: an eager `jnp.concatenate` (and each clip's `local_translations`)
+    # compiles once per distinct list of clip lengths, seconds for a library of hundreds of clips.
+    xp = jnp if traced else np
+    join = lambda xs: (
+        jnp.concatenate(xs) if traced else jnp.asarray(np.concatenate([np.asarray(x) for x in xs]))
+    )
     translations = [m.joint_translations for m in motions]
     if any(t is None for t in translations):
         translations = (
-            None if all(t is None for t in translations) else [m.local_translations() for m in motions]
+            None
+            if all(t is None for t in translations)
+            else [
+                local_translations(
+                    xp.asarray(m.skeleton.offsets),
+                    xp.asarray(m.root_translation),
+                    None if m.joint_translations is None else xp.asarray(m.joint_translations),
+                )
+                for m in motions
+            ]
         )
     return Motion(
         skeleton=first.skeleton,
-        rotations=jnp.concatenate([m.rotations for m in motions]),
-        root_translation=jnp.concatenate([m.root_translation for m in motions]),
+        rotations=join([m.rotations for m in motions]),
+        root_translation=join([m.root_translation for m in motions]),
         frame_rate=first.frame_rate,
-        joint_translations=None if translations is None else jnp.concatenate(translations),
+        joint_translations=None if translations is None else join(translations),
         name="+".join(m.name for m in motions),
     )
 

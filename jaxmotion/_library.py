@@ -27,7 +27,7 @@ import numpy as np
 from ._clips import RATE_TOLERANCE, at_rate, concatenate, fold_root
 from ._errors import plain_name
 from ._io import load
-from ._motion import Motion, Skeleton
+from ._motion import Motion, Skeleton, local_translations
 
 _SUFFIXES = (".bvh", ".amc")
 
@@ -80,7 +80,12 @@ class Library(eqx.Module):
                     rotations=c.rotations,
                     root_translation=c.root_translation,
                     frame_rate=c.frame_rate,
-                    joint_translations=np.asarray(c.local_translations()),
+                    # On the host: `local_translations` of jax arrays compiles once per clip length.
+                    joint_translations=local_translations(
+                        np.asarray(c.skeleton.offsets),
+                        np.asarray(c.root_translation),
+                        None if c.joint_translations is None else np.asarray(c.joint_translations),
+                    ),
                     name=c.name,
                 )
                 for c in self.clips
