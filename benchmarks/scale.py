@@ -28,6 +28,7 @@ import numpy as np
 
 THRESHOLDS = dict(point_cloud=0.05, linear=30.0, angular=3.0)  # the README's hybrid configuration
 RATE, WINDOW = 30.0, 10
+_STAGES: dict[str, float] = {}  # seconds per stage of the last `job`
 
 
 def library_motions(n_frames: int, data, seed: int = 0):
@@ -74,12 +75,23 @@ def job(motions):
     """Kinematics, momentum, transitions, graph, pruning, density: the measured job."""
     import jaxmotion
 
+    clock = time.perf_counter()
+
+    def stage(name):
+        nonlocal clock
+        now = time.perf_counter()
+        _STAGES[name] = now - clock
+        clock = now
+
     library = jaxmotion.load_library(motions, bones="keep")
+    stage("load_library")
     # One kinematics and one momentum call over the whole library (one compilation): momenta are central
     # differences, wrong only at a clip's first and last frame, which are never a window's middle frame.
     source = library.motion()
     positions = np.asarray(jaxmotion.forward_kinematics(source)[0])
     body = jaxmotion.momentum(source, jaxmotion.body_model(source.skeleton))
+    body = jaxmotion.Momentum(linear=np.asarray(body.linear), angular=np.asarray(body.angular))
+    stage("kinematics_momentum")
     cut = np.cumsum(library.clip_frames)[:-1]
     split = lambda x: np.split(np.asarray(x), cut)
     transitions = jaxmotion.sparse_transitions(
@@ -89,9 +101,55 @@ def job(motions):
         jaxmotion.Thresholds(**THRESHOLDS),
         window=WINDOW,
     )
+    stage("transitions")
     graph = jaxmotion.motion_graph(transitions)
+    stage("graph")
     pruned, _ = jaxmotion.prune(graph)
-    return transitions, pruned, jaxmotion.density(pruned), jaxmotion.average_transition_distance(pruned)
+    stage("prune")
+    out = transitions, pruned, jaxmotion.density(pruned), jaxmotion.average_transition_distance(pruned)
+    stage("measures")
+    return out
+
+
+def matmul_floor(windows: int, joints: int, tile: int = 600) -> float:
+    """Seconds of the point-cloud kernel's matrix products alone, as `jnp.dot`s of the same shapes: per tile
+    on and above the diagonal, frames (2J coordinates) against frames (cosine and sine layouts, 2 x 2J),
+    heights (J) against heights, and the windows' centroid paths (2k) against theirs (2 x 2k), in float32,
+    each reduced to a scalar so that none is skipped. Compilation excluded (a warm-up run on one tile)."""
+    import jax
+    import jax.numpy as jnp
+
+    tiles = -(-windows // tile)
+    frames = tile + WINDOW - 1 + 2
+    rng = np.random.default_rng(0)
+    operand = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)
+    a = (
+        operand(tiles * frames, 2 * joints),
+        operand(tiles * frames, joints),
+        operand(tiles * (tile + 2), 2 * WINDOW),
+    )
+    b = (
+        operand(tiles * frames, 2 * 2 * joints),
+        operand(tiles * frames, joints),
+        operand(tiles * (tile + 2), 2 * 2 * WINDOW),
+    )
+    pairs = jnp.asarray([(r, c) for r in range(tiles) for c in range(r, tiles)], dtype=jnp.int32)
+
+    @jax.jit
+    def products(pairs):
+        def step(total, pair):
+            for x, y, n in zip(a, b, (frames, frames, tile + 2), strict=True):
+                tx = jax.lax.dynamic_slice_in_dim(x, pair[0] * n, n)
+                ty = jax.lax.dynamic_slice_in_dim(y, pair[1] * n, n).reshape(n, -1, x.shape[1])
+                total += jnp.sum(jnp.einsum("ij,kcj->ick", tx, ty, precision="highest"))
+            return total, None
+
+        return jax.lax.scan(step, jnp.zeros((), jnp.float32), pairs)[0]
+
+    jax.block_until_ready(products(pairs[:1]))
+    start = time.perf_counter()
+    jax.block_until_ready(products(pairs))
+    return time.perf_counter() - start
 
 
 def one(n_frames: int, data) -> dict:
@@ -100,6 +158,8 @@ def one(n_frames: int, data) -> dict:
     transitions, pruned, density, distance = job(motions)
     seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    timings = dict(_STAGES)
+    floor = matmul_floor(transitions.num_windows, motions[0].skeleton.num_joints)
     return dict(
         frames=sum(m.num_frames for m in motions),
         transitions=transitions.num_transitions,
@@ -110,6 +170,8 @@ def one(n_frames: int, data) -> dict:
         nodes=pruned.num_nodes,
         density=density,
         average_distance=distance,
+        stages=timings,
+        matmul_floor=floor,
     )
 
 
@@ -138,6 +200,12 @@ def main(argv=None):
             f"peak_rss_mib={row['peak_rss_mib']:.0f}"
             f"  (cpu {row['cpu_seconds']:.1f} s, load {row['load']:.1f}; pruned graph: {row['nodes']} nodes, density {row['density']:.2e}, "
             f"average transition distance {row['average_distance']:.4f} m)",
+            flush=True,
+        )
+        stages = ", ".join(f"{name} {t:.1f} s" for name, t in row["stages"].items())
+        print(
+            f"  stages: {stages}; the transitions' matrix products alone (jnp.dot of the same shapes, float32): "
+            f"{row['matmul_floor']:.1f} s, so the transitions take {row['stages']['transitions'] / row['matmul_floor']:.0f}x that floor",
             flush=True,
         )
     for a, b in zip(rows, rows[1:], strict=False):
