@@ -5,8 +5,18 @@ would need about 240 GB. `sparse_transitions` computes the same transitions tile
 one-window halo) the point-cloud distance, the floor alignment, both momentum distances (B's momenta rotated by
 the pair's θ, heading-invariant as the dense path), the normalised score `max_k d_k / τ_k` of the metric asked
 for, its local minima within each clip pair (the tie rule of `local_minima`), the thresholds and the allowed
-pairs (`TransitionDatabase.allowed`). The tile's transitions are appended to one buffer that the tile loop
-carries, so memory is O(tile² + transitions), and everything runs in one compiled call.
+pairs (`TransitionDatabase.allowed`). The tile loop runs on the host in chunks of tiles, one compiled call per
+chunk (fixed shapes, one compilation): each tile gives its transitions in a fixed number of slots, and each
+chunk's are copied out into host lists that grow, while the next chunk runs. So memory is O(chunk · tile² +
+transitions), and however many transitions a library has, no finished tile is computed again: only a chunk
+with a tile (or a tile row) that found more than its slots runs again, with slots sized from the exact counts,
+which the chunks after it keep.
+
+Where the time goes (the 2-core CPU, `benchmarks/scale.py`): nearly all of it in the tiles; of a tile, the
+matrix products are a fraction (the benchmark prints their floor), the rest is elementwise passes over the
+tile's arrays (box sums, both momentum distances of both views, scores, the eight-neighbour minima, the picks),
+bound by memory traffic more than by arithmetic: the pairs' rotations given to the momenta as `(a, b)/|(a, b)|`
+instead of the materialised θ measured slower, not faster, for reading two arrays instead of one.
 
 The clips are concatenated and their windows laid out as in the dense database: windows that straddle two clips
 are compared too (the kernels run over the concatenation) but belong to no clip, so they are never a
