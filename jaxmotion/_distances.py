@@ -735,8 +735,7 @@ def _momentum_rows(pa, la, theta, pb, lb, *, dt, rotated_rows: bool = False):
     """Both distances for a block of rows, component by component: each output entry is formed once, in one
     fused pass, without materialising B's (rotated) vectors per pair.
 
-    `theta` is the pairs' rotation of B's vectors: angles, `(cos θ, sin θ)` (without trigonometry per pair), or
-    `None` for raw distances. `rotated_rows` rotates A's vectors (the rows) instead and measures them against
+    `theta` is the pairs' rotation of B's vectors (angles), or `None` for raw distances. `rotated_rows` rotates A's vectors (the rows) instead and measures them against
     B's, `‖p_B[j] − R_y(θ[i, j]) p_A[i]‖` (operations in the same order, so each entry is bit for bit that of
     the transposed call): the transposed view of a tile, in the tile's layout.
 
@@ -744,11 +743,7 @@ def _momentum_rows(pa, la, theta, pb, lb, *, dt, rotated_rows: bool = False):
     zeroed there before the arithmetic (the double `where`), so gradients at the other pairs stay finite."""
     pa, la, pb, lb = (x.astype(dt) for x in (pa, la, pb, lb))
     known = jnp.ones((pa.shape[0], pb.shape[0]), bool)
-    if isinstance(theta, tuple):
-        c, s = (x.astype(dt) for x in theta)
-        known = jnp.isfinite(c) & jnp.isfinite(s)
-        c, s = jnp.where(known, c, 1), jnp.where(known, s, 0)
-    elif theta is not None:
+    if theta is not None:
         theta = theta.astype(dt)
         known = jnp.isfinite(theta)
         theta = jnp.where(known, theta, 0)
