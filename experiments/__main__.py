@@ -8,7 +8,9 @@ page, `OUT/README.md`.
 
 Why processes: most of a default study's time is tracing and compiling, which use one core each, so two
 studies side by side on two cores take little more than the longer of the two; and each study's memory is
-returned when it ends.
+returned when it ends. Each running study is held to its own share of the cores (on Linux): XLA's CPU thread
+pool takes every core it sees, and two such pools on the same cores slowed the solver loops of `conic_noise`
+4–7× (each of many small parallel operations waits for a descheduled thread).
 """
 
 import argparse
@@ -31,6 +33,17 @@ def _available_cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         return os.cpu_count() or 1
+
+
+def _core_shares(jobs: int) -> list[set[int] | None]:
+    """One disjoint set of the available cores per job slot (`None`, no pinning, where that is impossible)."""
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return [None] * jobs
+    if jobs == 1 or len(cores) < jobs:
+        return [None] * jobs
+    return [set(cores[slot::jobs]) for slot in range(jobs)]
 
 
 def main(argv=None) -> int:
@@ -77,6 +90,7 @@ def _command(name: str, args) -> list[str]:
 def _run_all(names, args, jobs):
     """Run the studies, `jobs` at a time, longest first; the seconds each took and the names that failed."""
     pending = sorted(names, key=LONGEST_FIRST.index)
+    free_shares = _core_shares(jobs)
     running, seconds, failures = {}, {}, []
     bar = progress(range(len(names)), desc="experiments")
     bar_iter = iter(bar)
@@ -90,14 +104,22 @@ def _run_all(names, args, jobs):
             (args.out / name).mkdir(parents=True, exist_ok=True)
             log = open(args.out / name / LOG_NAME, "w")
             print(f"== {name} (log: {args.out / name / LOG_NAME})", flush=True)
-            process = subprocess.Popen(_command(name, args), stdout=log, stderr=subprocess.STDOUT, env=env)
-            running[name] = (process, log, time.perf_counter())
+            share = free_shares.pop()
+            process = subprocess.Popen(
+                _command(name, args),
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+                preexec_fn=None if share is None else lambda share=share: os.sched_setaffinity(0, share),
+            )
+            running[name] = (process, log, time.perf_counter(), share)
         time.sleep(0.2)
-        for name, (process, log, started) in list(running.items()):
+        for name, (process, log, started, share) in list(running.items()):
             if process.poll() is None:
                 continue
             log.close()
             del running[name]
+            free_shares.append(share)
             next(bar_iter, None)
             took = time.perf_counter() - started
             if process.returncode == 0:
