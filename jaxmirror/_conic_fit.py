@@ -177,10 +177,12 @@ class _Start(eqx.Module):
 
 
 def _depth_starts(data: _Data, count: int) -> _Start:
-    """`count` starts (batched) at common depths along every ray, 2 % to 100 % of the distance to the scene.
+    """`count` starts (batched) at common depths along every ray, 2 % to 800 % of the distance to the scene.
 
     Without a guess the mirror's distance is unknown; each depth comes with the conic that best fits its
-    points linearly.
+    points linearly, convex or concave as the bisectors there say. The depths reach well beyond the scene
+    points: a camera looking up into a concave mirror (or at a distant convex one) sees scene points nearer
+    than the mirror, and from depths short of the mirror the dogleg ends at `max_steps`.
     """
     rays = _units(data.directions)
     reach = jnp.median(safe_norm(data.scene_points - data.centre[None, :]))
@@ -192,7 +194,7 @@ def _depth_starts(data: _Data, count: int) -> _Start:
             jnp.concatenate([(x[:, 2] - frame.pivot) / frame.scale, _linear_conic(x, data, frame)]), frame
         )
 
-    return jax.vmap(at_depth)(jnp.geomspace(0.02, 1.0, count) * reach)
+    return jax.vmap(at_depth)(jnp.geomspace(0.02, 8.0, count) * reach)
 
 
 def _guess_start(data: _Data, init: Conic) -> _Start:
@@ -350,7 +352,7 @@ def conic_from_points(
     scene_points: Float[ArrayLike, "n 3"],
     *,
     init: Conic | None = None,
-    starts: int = 12,
+    starts: int = 16,
     pixels: bool = True,
     opening: int = 1,
     rtol: float = 1e-10,
@@ -374,8 +376,8 @@ def conic_from_points(
     - `scene_points`: the known scene points, shape `(n, 3)`.
     - `init`: a guess of the conic, giving one start: the heights where its sheet meets the camera rays (or
       comes nearest to them). `None`: no such start.
-    - `starts`: the number of further starts, at common depths along the rays from 2 % to 100 % of the
-      distance to the scene (each with the conic that fits those points linearly); `0` with `init` for a
+    - `starts`: the number of further starts, at common depths along the rays from 2 % to 800 % of the
+      distance to the scene, the mirror nearer or farther than the scene points (each with the conic that fits those points linearly); `0` with `init` for a
       purely local fit from `init`.
     - `pixels`: the unit of `image_points`.
     - `opening`: the fitted conic's sheet (see `Conic`) when `init` is `None`; `init.opening` otherwise.
@@ -440,7 +442,7 @@ def conic_from_three_points(
     *,
     init: Conic | None = None,
     method: Literal["levenberg_marquardt", "newton"] = "levenberg_marquardt",
-    starts: int = 12,
+    starts: int = 16,
     pixels: bool = True,
     opening: int = 1,
     rtol: float = 1e-10,
