@@ -49,4 +49,12 @@ from ._reflection import OUTSIDE_IMAGE as OUTSIDE_IMAGE
 from ._reflection import Projection as Projection
 from ._reflection import forward_project as forward_project
 from ._reflection import reflection_residual as reflection_residual
+from ._rig import Pose as Pose
+from ._rig import Rig as Rig
+from ._rig import RigProjection as RigProjection
+from ._rig import rotation_matrix as rotation_matrix
+from ._rig_calibration import RigCalibration as RigCalibration
+from ._rig_calibration import calibrate_rig as calibrate_rig
+from ._rig_calibration import initial_poses as initial_poses
+from ._rig_calibration import rig_cramer_rao_bound as rig_cramer_rao_bound
 from ._rk4 import rk4 as rk4

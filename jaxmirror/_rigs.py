@@ -30,11 +30,15 @@ rig 7–11 cm from the axis. Their images span about 100 × 180 pixels beside th
 inside the image border.
 """
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Float
 
 from ._camera import Camera
 from ._curves import LineSegment, Polygon
 from ._mirrors import Conic, MirrorOfRevolution, RevolutionSurface
+from ._rig import Pose, Rig, rotation_matrix
 
 FOCAL_LENGTH = 8e-3
 """An 8 mm lens."""
@@ -162,3 +166,90 @@ def segment(*, start=(0.07, -0.08, -0.04), end=(0.11, 0.08, -0.04)) -> LineSegme
     **Returns:** the `LineSegment`.
     """
     return LineSegment(start, end)
+
+
+def tilted_rig(
+    mirror: str = "ellipsoid", *, tilt=(0.0, 0.0), offset=(0.0, 0.0), distortion=(0.0, 0.0)
+) -> Rig:
+    """A rig of `rig`'s camera and conic mirror, its camera tilted and offset from the mirror axis.
+
+    **Arguments:**
+
+    - `mirror`: one of `MIRRORS` but `"polynomial"` (a `Rig` holds a `Conic`).
+    - `tilt`: `(t1, t2)`, radians (see `Rig`).
+    - `offset`: the camera centre's `(c1, c2)`, metres.
+    - `distortion`: `(k1, k2)`.
+
+    **Returns:** the `Rig`.
+    """
+    if mirror == "polynomial":
+        raise ValueError("tilted_rig: a Rig holds a Conic; 'polynomial' is not one")
+    rig = Rig.from_camera(camera(centre=(offset[0], offset[1], 0.0)), globals()["mirror"](mirror))
+    return eqx.tree_at(
+        lambda r: (r.tilt, r.distortion), rig, (jnp.asarray(tilt, float), jnp.asarray(distortion, float))
+    )
+
+
+def checkerboard(columns: int = 9, rows: int = 6, square: float = 0.02) -> jnp.ndarray:
+    """The inner corners of a checkerboard in its own frame: a `columns × rows` grid in the plane x3 = 0,
+    centred on the origin.
+
+    **Arguments:**
+
+    - `columns`, `rows`: corners along x1 and x2 (static).
+    - `square`: the side of a square, metres.
+
+    **Returns:** shape `(columns · rows, 3)`, row by row.
+    """
+    if columns < 2 or rows < 2:
+        raise ValueError(f"checkerboard: needs at least 2 × 2 corners, got {columns} × {rows}")
+    x, y = jnp.meshgrid(
+        (jnp.arange(columns) - (columns - 1) / 2) * square, (jnp.arange(rows) - (rows - 1) / 2) * square
+    )
+    return jnp.stack([x.ravel(), y.ravel(), jnp.zeros(columns * rows)], axis=1)
+
+
+def _look_at(normal: Float[Array, "3"], spin: Float[Array, ""]) -> Float[Array, "3 3"]:
+    """A rotation whose third column is the unit `normal`, turned by `spin` about it."""
+    z = normal / jnp.linalg.norm(normal)
+    helper = jnp.where(jnp.abs(z[2]) < 0.9, jnp.array([0.0, 0.0, 1.0]), jnp.array([1.0, 0.0, 0.0]))
+    x = jnp.cross(helper, z)
+    x = x / jnp.linalg.norm(x)
+    base = jnp.stack([x, jnp.cross(z, x), z], axis=1)
+    return base @ rotation_matrix(jnp.stack([0.0, 0.0, spin]))
+
+
+def random_views(
+    key: Array,
+    count: int,
+    *,
+    distance: tuple[float, float] = (0.11, 0.15),
+    height: tuple[float, float] = (-0.06, -0.01),
+    target: float = 0.075,
+    wobble: float = 0.25,
+) -> Pose:
+    """Random poses of a planar pattern around a rig whose mirror sits above the camera on the x3 axis.
+
+    Each pattern stands at a random azimuth, `distance` from the axis and `height` (uniform ranges, metres),
+    facing the mirror's point `(0, 0, target)` up to a random tilt of at most `wobble` radians, turned by a
+    random angle about its normal.
+
+    **Arguments:**
+
+    - `key`: a JAX random key.
+    - `count`: the number of views (static).
+    - `distance`, `height`, `target`, `wobble`: see above.
+
+    **Returns:** the batched `Pose` (rotation `(count, 3, 3)`, translation `(count, 3)`).
+    """
+    keys = jax.random.split(key, 6)
+    azimuth = jax.random.uniform(keys[0], (count,), maxval=2 * jnp.pi)
+    radius = jax.random.uniform(keys[1], (count,), minval=distance[0], maxval=distance[1])
+    z = jax.random.uniform(keys[2], (count,), minval=height[0], maxval=height[1])
+    centres = jnp.stack([radius * jnp.cos(azimuth), radius * jnp.sin(azimuth), z], axis=1)
+    facing = jnp.array([0.0, 0.0, target])[None, :] - centres
+    facing = facing / jnp.linalg.norm(facing, axis=1, keepdims=True)
+    tilt = wobble * jax.random.uniform(keys[3], (count, 1)) * jax.random.normal(keys[4], (count, 3))
+    normals = jax.vmap(lambda n, t: rotation_matrix(t) @ n)(facing, jnp.clip(tilt, -wobble, wobble))
+    spin = jax.random.uniform(keys[5], (count,), maxval=2 * jnp.pi)
+    return Pose(jax.vmap(_look_at)(normals, spin), centres)

@@ -1,0 +1,595 @@
+"""Calibration of a whole catadioptric rig from K views of a planar pattern of unknown pose.
+
+`calibrate_rig` minimises the reprojection error in pixels over every visible pattern point of every view,
+Σ_k Σ_j v_kj ‖π(R_k X_j + t_k; θ) − u_kj‖², where π is `Rig.project` (the exact `forward_project`, then the
+lens), θ the rig's parameters asked for (the conic, the mirror pose, the intrinsics) and (R_k, t_k) each
+view's pattern pose, six degrees of freedom each. Levenberg–Marquardt (optimistix).
+
+Block structure. A view's pose moves only its own points, and a point's pixels depend on its pose only
+through its scene point P = R X + t. So the Jacobian is assembled from one batch of forward-mode derivatives
+of a single projection of every point: one tangent per rig parameter and three scene-point tangents (the
+same unit vector at every point: the points' solves are independent, so one tangent gives every point's own
+column), chained with ∂P/∂(pose) per point. That is p + 3 tangents instead of p + 6K. The covariance is
+computed blockwise as well: the rig parameters' marginal covariance from the Schur complement of the
+block-diagonal pose blocks of JᵀJ, each pose's from its block and the coupling.
+
+Start. The user gives the nominal rig (the manufacturer's mirror, untilted, nominal intrinsics) and no
+poses: each observed pixel is traced back through the nominal rig (camera ray, mirror point, reflected ray).
+Treating a view's rays as if they met in one point (their least-squares intersection, the central
+approximation), the pattern's plane-to-ray homography gives its pose by a linear solve (DLT); the pose is
+then refined on the non-central rays themselves (point-to-ray distances, Levenberg–Marquardt per view).
+
+Unknowns are scaled as in `calibrate_conic`: the conic in the centred frame of the mirror points, lengths in
+units of their RMS radius ℓ, the focal length relative to its start, the principal point in units of
+f / pitch pixels (so that it weighs like the tilt, in radians), rotations as rotation vectors about the
+start (radians). Covariances are reported in the physical parameters, rotations as rotation vectors.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+from jax.custom_derivatives import SymbolicZero
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from ._calibration import _Scaling as _ConicScaling
+from ._camera import safe_norm, unit
+from ._conic_fit import FitResult, _frame
+from ._mirrors import Conic
+from ._rig import Pose, Rig, rotation_matrix
+
+_GROUPS = {
+    "conic": ("A", "B", "C"),
+    "tilt": ("t1", "t2"),
+    "offset": ("c1", "c2"),
+    "height": ("c3",),
+    "focal_length": ("f",),
+    "principal_point": ("u0", "v0"),
+    "distortion": ("k1", "k2"),
+}
+
+
+def _names(fit: tuple[str, ...]) -> tuple[str, ...]:
+    for group in fit:
+        if group not in _GROUPS:
+            raise ValueError(f"calibrate_rig: `fit` may name {tuple(_GROUPS)}, got {group!r}")
+    if "conic" in fit and "height" in fit:
+        raise ValueError(
+            "calibrate_rig: `fit` cannot hold both 'conic' and 'height': an axial shift of the camera is an "
+            "axial shift of the mirror, which the conic's B and C absorb (a gauge freedom); fit one of them"
+        )
+    return tuple(name for group in _GROUPS if group in fit for name in _GROUPS[group])
+
+
+def _values(rig: Rig) -> dict[str, Array]:
+    m = rig.mirror
+    return {
+        "A": m.A,
+        "B": m.B,
+        "C": m.C,
+        "t1": rig.tilt[0],
+        "t2": rig.tilt[1],
+        "c1": rig.centre[0],
+        "c2": rig.centre[1],
+        "c3": rig.centre[2],
+        "f": rig.focal_length,
+        "u0": rig.principal_point[0],
+        "v0": rig.principal_point[1],
+        "k1": rig.distortion[0],
+        "k2": rig.distortion[1],
+    }
+
+
+def _physical(rig: Rig, names: tuple[str, ...]) -> Float[Array, " p"]:
+    values = _values(rig)
+    return jnp.stack([values[name] for name in names])
+
+
+def _rebuild(theta: Float[Array, " p"], rig: Rig, names: tuple[str, ...]) -> Rig:
+    """`rig` with the physical parameters `theta` in the order of `names`."""
+    values = _values(rig) | dict(zip(names, theta, strict=True))
+    return eqx.tree_at(
+        lambda r: (r.mirror, r.tilt, r.centre, r.focal_length, r.principal_point, r.distortion),
+        rig,
+        (
+            Conic(values["A"], values["B"], values["C"], opening=rig.mirror.opening),
+            jnp.stack([values["t1"], values["t2"]]),
+            jnp.stack([values["c1"], values["c2"], values["c3"]]),
+            values["f"],
+            jnp.stack([values["u0"], values["v0"]]),
+            jnp.stack([values["k1"], values["k2"]]),
+        ),
+    )
+
+
+class _Scaling(eqx.Module):
+    """Affine map between the solver's dimensionless unknowns and the physical parameters (see the module
+    docstring); the conic as in `calibrate_conic`."""
+
+    conic: _ConicScaling
+    units: Float[Array, " p"]
+    origin: Float[Array, " p"]
+    names: tuple[str, ...] = eqx.field(static=True)
+
+    def to_physical(self, u: Float[Array, " p"]) -> Float[Array, " p"]:
+        theta = self.origin + u * self.units
+        if self.names[:3] == ("A", "B", "C"):
+            theta = theta.at[:3].set(self.conic.to_physical(u[:3]))
+        return theta
+
+    def from_physical(self, theta: Float[Array, " p"]) -> Float[Array, " p"]:
+        u = (theta - self.origin) / self.units
+        if self.names[:3] == ("A", "B", "C"):
+            u = u.at[:3].set(self.conic.from_physical(theta[:3]))
+        return u
+
+
+def _scaling(rig: Rig, names: tuple[str, ...], length: Array, pivot: Array) -> _Scaling:
+    f = rig.focal_length
+    units = {"t1": 1.0, "t2": 1.0, "c1": length, "c2": length, "c3": length, "f": f, "k1": 1.0, "k2": 1.0}
+    units |= {"u0": f / rig.pixel_pitch, "v0": f / rig.pixel_pitch, "A": 1.0, "B": 1.0, "C": 1.0}
+    theta0 = _physical(rig, names)
+    conic = _ConicScaling(pivot, length, f, theta0[:3], ("A", "B", "C"))
+    return _Scaling(conic, jnp.stack([jnp.asarray(units[n], float) for n in names]), theta0, names)
+
+
+class _Problem(eqx.Module):
+    """Everything but the unknowns: the start (rig and poses), the scaling, the pattern."""
+
+    rig: Rig
+    rotations: Float[Array, "k 3 3"]
+    translations: Float[Array, "k 3"]
+    scaling: _Scaling
+    pattern: Float[Array, "n 3"]
+    grid: int = eqx.field(static=True)
+
+
+def _view(problem: _Problem, rotation, translation, u: Float[Array, " 6"]) -> Float[Array, "n 3"]:
+    """One view's pattern points in the mirror's frame, for its pose unknowns (a rotation vector about the
+    start, a translation from it in units of ℓ)."""
+    r = rotation_matrix(u[:3]) @ rotation
+    return problem.pattern @ r.T + (translation + problem.scaling.conic.length * u[3:])[None, :]
+
+
+def _poses(problem: _Problem, pose_u: Float[Array, "k 6"]) -> Pose:
+    rotations = jax.vmap(lambda r, u: rotation_matrix(u[:3]) @ r)(problem.rotations, pose_u)
+    return Pose(rotations, problem.translations + problem.scaling.conic.length * pose_u[:, 3:])
+
+
+def _pixels(problem: _Problem, u: Float[Array, " p"], scene: Float[Array, "m 3"]):
+    rig = _rebuild(problem.scaling.to_physical(u), problem.rig, problem.scaling.names)
+    projection = rig.project(scene, grid=problem.grid)
+    return projection.pixels, projection.ok
+
+
+class _Linearised(eqx.Module):
+    """The residuals and their blocked Jacobian at one point: rig columns (m, 2, p), pose columns
+    (k, n, 2, 6), and the mask of the points that count."""
+
+    residuals: Float[Array, "k n 2"]
+    rig_jacobian: Float[Array, "k n 2 p"]
+    pose_jacobian: Float[Array, "k n 2 6"]
+    used: Bool[Array, "k n"]
+    ok: Bool[Array, "k n"]
+
+
+def _linearise(problem: _Problem, u, pose_u, observed, visible) -> _Linearised:
+    k, n = visible.shape
+    p = u.shape[0]
+    view = jax.vmap(lambda r, t, v: _view(problem, r, t, v))
+    scene = view(problem.rotations, problem.translations, pose_u)  # (k, n, 3)
+    scene_of_pose = jax.vmap(jax.jacfwd(lambda r, t, v: _view(problem, r, t, v), argnums=2))(
+        problem.rotations, problem.translations, pose_u
+    )  # (k, n, 3, 6)
+    flat = scene.reshape(k * n, 3)
+    # p rig tangents, then the three unit scene tangents shared by every point
+    rig_tangents = jnp.concatenate([jnp.eye(p), jnp.zeros((3, p))])
+    scene_tangents = jnp.concatenate([jnp.zeros((p, 3)), jnp.eye(3)])[:, None, :] * jnp.ones((1, k * n, 1))
+
+    def jvp(du, dscene):
+        (pixels, ok), (dpixels, _) = jax.jvp(lambda a, b: _pixels(problem, a, b), (u, flat), (du, dscene))
+        return pixels, ok, dpixels
+
+    pixels, ok, derivatives = jax.vmap(jvp, out_axes=(None, None, 0))(rig_tangents, scene_tangents)
+    pixels, ok = pixels.reshape(k, n, 2), ok.reshape(k, n)
+    derivatives = jnp.moveaxis(derivatives, 0, -1).reshape(k, n, 2, p + 3)
+    used = visible & ok
+    mask = used[:, :, None, None]
+    rig_jacobian = jnp.where(mask, derivatives[..., :p], 0.0)
+    pose_jacobian = jnp.where(mask, derivatives[..., p:] @ scene_of_pose, 0.0)
+    residuals = jnp.where(used[:, :, None], pixels - observed, 0.0)
+    return _Linearised(residuals, rig_jacobian, pose_jacobian, used, ok)
+
+
+@jax.custom_jvp
+def _residuals(u, pose_u, observed, visible, problem):
+    scene = jax.vmap(lambda r, t, v: _view(problem, r, t, v))(problem.rotations, problem.translations, pose_u)
+    k, n = visible.shape
+    pixels, ok = _pixels(problem, u, scene.reshape(k * n, 3))
+    used = (visible & ok.reshape(k, n))[:, :, None]
+    return jnp.where(used, pixels.reshape(k, n, 2) - observed, 0.0).reshape(-1)
+
+
+def _residuals_jvp(primals, tangents):
+    # The problem (start, scaling, pattern) and the visibility are constants (stop_gradient): only the
+    # unknowns and the observed pixels carry tangents. The blocked Jacobian is built once per point of
+    # linearisation; the tangents (one per column when optimistix materialises J) are products with it.
+    u, pose_u, observed, visible, problem = primals
+    du, dpose, dobserved = tangents[:3]
+    lin = _linearise(problem, u, pose_u, observed, visible)
+    tangent = jnp.zeros_like(lin.residuals)
+    if not isinstance(du, SymbolicZero):
+        tangent = tangent + lin.rig_jacobian @ du
+    if not isinstance(dpose, SymbolicZero):
+        tangent = tangent + jnp.einsum("knij,kj->kni", lin.pose_jacobian, dpose)
+    if not isinstance(dobserved, SymbolicZero):
+        tangent = tangent - jnp.where(lin.used[:, :, None], dobserved, 0.0)
+    return lin.residuals.reshape(-1), tangent.reshape(-1)
+
+
+_residuals.defjvp(_residuals_jvp, symbolic_zeros=True)
+
+
+def _traced_rays(rig: Rig, observed: Float[Array, "k n 2"]):
+    """Each pixel traced back through `rig`: the mirror point, the unit reflected direction, whether the camera
+    ray meets the mirror."""
+    camera = rig.camera
+    k, n = observed.shape[:2]
+    rays = jax.vmap(camera.ray)(rig.undistort(observed.reshape(k * n, 2)))
+    t, hit = jax.vmap(rig.mirror.intersect, in_axes=(None, 0))(camera.centre, rays)
+    x = camera.centre[None, :] + t[:, None] * rays
+    d = jax.vmap(lambda xj, rj: unit(rig.mirror.reflect(xj, rj)))(x, rays)
+    return x.reshape(k, n, 3), d.reshape(k, n, 3), hit.reshape(k, n)
+
+
+def _central_pose(pattern, x, d, w):
+    """A view's pose from its traced rays, as if they met in one point (the DLT of the plane-to-ray
+    homography); `w` weighs (masks) the points."""
+    projector = jnp.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    weighted = w[:, None, None] * projector
+    viewpoint = jnp.linalg.solve(jnp.sum(weighted, 0), jnp.sum(weighted @ x[:, :, None], 0)[:, 0])
+    # Hartley's normalisation of the pattern coordinates
+    count = jnp.maximum(jnp.sum(w), 1.0)
+    mean = jnp.sum(w[:, None] * pattern[:, :2], 0) / count
+    spread = jnp.sqrt(jnp.sum(w * jnp.sum((pattern[:, :2] - mean[None, :]) ** 2, 1)) / count)
+    q = jnp.concatenate([(pattern[:, :2] - mean[None, :]) / spread, jnp.ones((pattern.shape[0], 1))], 1)
+    zero = jnp.zeros_like(q)
+    d1, d2, d3 = d[:, 0:1], d[:, 1:2], d[:, 2:3]
+    # d × (H q) = 0, three rows per point, in the unknowns vec(H) (row by row)
+    rows = (
+        jnp.concatenate(
+            [
+                jnp.concatenate([zero, -d3 * q, d2 * q], 1),
+                jnp.concatenate([d3 * q, zero, -d1 * q], 1),
+                jnp.concatenate([-d2 * q, d1 * q, zero], 1),
+            ]
+        )
+        * jnp.tile(w, 3)[:, None]
+    )
+    h = jnp.linalg.svd(rows, full_matrices=False)[2][-1].reshape(3, 3)
+    # H = λ [s r1, s r2, R μ + t − o]
+    scale = 0.5 * (safe_norm(h[:, 0]) + safe_norm(h[:, 1])) / spread
+    sign = jnp.where(jnp.sum(w * ((q @ h.T) * d).sum(1)) >= 0, 1.0, -1.0)
+    h = sign * h / scale
+    r1, r2 = h[:, 0] / spread, h[:, 1] / spread
+    u_, _, vt = jnp.linalg.svd(jnp.stack([r1, r2, jnp.cross(r1, r2)], axis=1))
+    rotation = u_ @ jnp.diag(jnp.array([1.0, 1.0, jnp.linalg.det(u_ @ vt)])) @ vt
+    mean3 = jnp.concatenate([mean, jnp.zeros(1)])
+    return rotation, h[:, 2] - rotation @ mean3 + viewpoint
+
+
+def _ray_residuals(v, args):
+    pattern, x, d, w, rotation, translation, length = args
+    points = pattern @ (rotation_matrix(v[:3]) @ rotation).T + (translation + length * v[3:])[None, :]
+    offset = points - x
+    return (w[:, None] * (offset - jnp.sum(offset * d, 1, keepdims=True) * d) / length).reshape(-1)
+
+
+def initial_poses(
+    rig: Rig,
+    pattern: Float[ArrayLike, "n 3"],
+    image_points: Float[ArrayLike, "k n 2"],
+    visible: Bool[ArrayLike, "k n"],
+    *,
+    max_steps: int = 64,
+) -> tuple[Pose, Bool[Array, "k n"]]:
+    """Each view's pattern pose from the pixels alone, through a nominal rig (no pose needed).
+
+    Each pixel is traced back through `rig` to its reflected ray; the central approximation (the rays as if
+    from their least-squares meeting point) gives the pose by the DLT of the plane-to-ray homography, then
+    Levenberg–Marquardt on the point-to-ray distances of the true, non-central rays refines it.
+
+    **Arguments:**
+
+    - `rig`: the nominal rig.
+    - `pattern`: the pattern's points in its own frame, `(n, 3)` with x3 = 0 (or `(n, 2)`).
+    - `image_points`: `(k, n, 2)` pixels.
+    - `visible`: `(k, n)`, which points are observed.
+    - `max_steps`: of each view's refinement.
+
+    **Returns:** `(poses, traced)`: the batched `Pose` (`(k, 3, 3)`, `(k, 3)`), and which observed pixels'
+    camera rays meet the nominal mirror (the others take no part).
+    """
+    pattern, image_points, visible = _check_inputs(pattern, image_points, visible, "initial_poses")
+    x, d, hit = _traced_rays(rig, image_points)
+    w = (visible & hit).astype(x.dtype)
+    rotations, translations = jax.vmap(_central_pose, in_axes=(None, 0, 0, 0))(pattern, x, d, w)
+    length = jnp.sqrt(jnp.mean(pattern[:, 0] ** 2 + pattern[:, 1] ** 2))
+    solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12)
+
+    def refine(x, d, w, rotation, translation):
+        args = (pattern, x, d, w, rotation, translation, length)
+        sol = optx.least_squares(_ray_residuals, solver, jnp.zeros(6), args, max_steps=max_steps, throw=False)
+        ok = jnp.all(jnp.isfinite(sol.value))
+        v = jnp.where(ok, sol.value, 0.0)
+        return rotation_matrix(v[:3]) @ rotation, translation + length * v[3:]
+
+    rotations, translations = jax.vmap(refine)(x, d, w, rotations, translations)
+    return Pose(rotations, translations), visible & hit
+
+
+def _check_inputs(pattern, image_points, visible, name):
+    pattern = jnp.asarray(pattern, dtype=float)
+    if pattern.ndim == 2 and pattern.shape[1] == 2:
+        pattern = jnp.concatenate([pattern, jnp.zeros((pattern.shape[0], 1))], 1)
+    if pattern.ndim != 2 or pattern.shape[1] != 3:
+        raise ValueError(f"{name}: `pattern` must have shape (n, 3) or (n, 2), got {pattern.shape}")
+    n = pattern.shape[0]
+    image_points = jnp.asarray(image_points, dtype=float)
+    if image_points.ndim != 3 or image_points.shape[1:] != (n, 2):
+        raise ValueError(f"{name}: `image_points` must have shape (k, {n}, 2), got {image_points.shape}")
+    visible = jnp.asarray(visible, dtype=bool)
+    if visible.shape != image_points.shape[:2]:
+        raise ValueError(f"{name}: `visible` must have shape {image_points.shape[:2]}, got {visible.shape}")
+    if not isinstance(pattern, jax.core.Tracer) and float(jnp.max(jnp.abs(pattern[:, 2]))) != 0.0:
+        raise ValueError(
+            f"{name}: `pattern` must be planar, its third coordinate zero (a pattern's own frame)"
+        )
+    return pattern, image_points, visible
+
+
+def _ray_space_residuals(y, args):
+    """Point-to-ray distances (units of ℓ) of every used point, each pixel traced back through the rig of
+    the unknowns: the reprojection problem's cheap cousin, with no forward projection to solve."""
+    u, pose_u = y
+    problem, observed, used = args
+    rig = _rebuild(problem.scaling.to_physical(u), problem.rig, problem.scaling.names)
+    x, d, hit = _traced_rays(rig, observed)
+    scene = jax.vmap(lambda r, t, v: _view(problem, r, t, v))(problem.rotations, problem.translations, pose_u)
+    offset = scene - x
+    perpendicular = offset - jnp.sum(offset * d, -1, keepdims=True) * d
+    keep = (used & hit)[..., None]
+    return jnp.where(keep, perpendicular / problem.scaling.conic.length, 0.0).reshape(-1)
+
+
+class RigCalibration(eqx.Module):
+    """The result of `calibrate_rig`.
+
+    **Fields:**
+
+    - `rig`: the estimated `Rig` (the parameters not fitted as given).
+    - `poses`: each view's estimated pattern pose (batched `Pose`, `(k, 3, 3)` and `(k, 3)`).
+    - `parameters`: the rig parameters fitted, shape `(p,)`, in the order of `names`.
+    - `names`: of the parameters, from `A B C`, `t1 t2` (tilt, rad), `c1 c2` (offset), `c3` (height), `f`,
+      `u0 v0` (pixels), `k1 k2` (static). This and the fields above carry derivatives (with respect to the
+      observed pixels, implicitly through the solve); the statistics below do not.
+    - `covariance`: σ̂² times the rig parameters' block of (JᵀJ)⁻¹ (the Schur complement of the poses),
+      σ̂² = ‖r‖² / (2 m − p − 6 k) over the m points used, shape `(p, p)`.
+    - `sd`: the parameters' standard deviations, shape `(p,)`.
+    - `relative_sd`: of A, B, C relative to their estimates, shape `(3,)` (`(0,)` without the conic).
+    - `pose_sd`: each view's pose standard deviations, `(k, 6)`: the rotation vector's three (rad), the
+      translation's three (m).
+    - `residuals`: predicted minus observed pixels, `(k, n, 2)`, zero where a point is not used.
+    - `rms_residual`: their root mean square per coordinate over the points used, pixels.
+    - `used`: `(k, n)`, the points observed, traced back at the start and seen at the estimate.
+    - `condition_number`: of J in the solver's scaled unknowns.
+    - `result`: a `FitResult`: the solver's, `rank_deficient` where J has no full rank, `not_visible` where
+      an observed point is not seen at the estimate, `poorly_determined` where a `relative_sd` exceeds
+      `max_relative_sd`.
+    - `num_steps`: the solver's steps.
+    """
+
+    rig: Rig
+    poses: Pose
+    parameters: Float[Array, " p"]
+    names: tuple[str, ...] = eqx.field(static=True)
+    covariance: Float[Array, "p p"]
+    sd: Float[Array, " p"]
+    relative_sd: Float[Array, " a"]
+    pose_sd: Float[Array, "k 6"]
+    residuals: Float[Array, "k n 2"]
+    rms_residual: Float[Array, ""]
+    used: Bool[Array, "k n"]
+    condition_number: Float[Array, ""]
+    result: FitResult
+    num_steps: Int[Array, ""]
+
+
+def _blocked_inverse(lin: _Linearised):
+    """(JᵀJ)⁻¹'s rig block (the inverse Schur complement over the poses) and the diagonals of its pose blocks,
+    in the solver's units; and the condition number of J."""
+    k, n, _, p = lin.rig_jacobian.shape
+    jg = lin.rig_jacobian.reshape(k, 2 * n, p)
+    jv = lin.pose_jacobian.reshape(k, 2 * n, 6)
+    u_block = jnp.einsum("kmp,kmq->pq", jg, jg)
+    w_blocks = jnp.einsum("kmp,kmj->kpj", jg, jv)
+    v_blocks = jnp.einsum("kmi,kmj->kij", jv, jv)
+    v_inverse = jnp.linalg.inv(v_blocks)
+    schur = u_block - jnp.einsum("kpi,kij,kqj->pq", w_blocks, v_inverse, w_blocks)
+    schur_inverse = jnp.linalg.inv(schur)
+    coupling = jnp.einsum("kij,kpj->kip", v_inverse, w_blocks)  # V⁻¹ Wᵀ
+    pose_inverse = v_inverse + jnp.einsum("kip,pq,kjq->kij", coupling, schur_inverse, coupling)
+    # the condition number of the whole J (dense: k blocks of columns)
+    full = jnp.concatenate(
+        [jg.reshape(-1, p), (jv[:, :, None, :] * jnp.eye(k)[:, None, :, None]).reshape(k * 2 * n, 6 * k)], 1
+    )
+    s = jnp.linalg.svd(full, compute_uv=False)
+    condition = jnp.where(s[-1] > 0, s[0] / jnp.where(s[-1] > 0, s[-1], 1.0), jnp.inf)
+    finite = jnp.all(jnp.isfinite(schur_inverse)) & jnp.all(jnp.isfinite(pose_inverse))
+    condition = jnp.where(finite, condition, jnp.inf)
+    return schur_inverse, jnp.diagonal(pose_inverse, axis1=1, axis2=2), condition
+
+
+@eqx.filter_jit
+def calibrate_rig(
+    init: Rig,
+    pattern: Float[ArrayLike, "n 3"],
+    image_points: Float[ArrayLike, "k n 2"],
+    visible: Bool[ArrayLike, "k n"] | None = None,
+    *,
+    fit: tuple[str, ...] = ("conic", "tilt", "offset", "focal_length"),
+    poses: Pose | None = None,
+    rtol: float = 1e-10,
+    atol: float = 1e-10,
+    max_steps: int = 100,
+    max_condition: float = 1e12,
+    max_relative_sd: float = 0.5,
+    grid: int = 16,
+) -> RigCalibration:
+    """Calibrate a catadioptric rig from K views of a planar pattern: the conic, the mirror pose, the
+    intrinsics asked for, and each view's 6-dof pattern pose.
+
+    Levenberg–Marquardt (optimistix) on the pixel reprojection error of every visible point, with the
+    blocked Jacobian of the module docstring. The start: the rig `init` (the nominal mirror, its nominal
+    pose and intrinsics) and, unless `poses` is given, `initial_poses`. The rotation of the rig about the
+    mirror axis is the gauge freedom, fixed (`Rig`'s tilt has no component about the axis). Jitted.
+
+    **Arguments:**
+
+    - `init`: the nominal `Rig`, the start of every parameter fitted and the value of the others.
+    - `pattern`: the pattern's points in its own frame, `(n, 3)` with x3 = 0 (or `(n, 2)`), metres.
+    - `image_points`: the observed pixels, `(k, n, 2)` (any finite value where not visible).
+    - `visible`: `(k, n)`, which points are observed (default all).
+    - `fit`: the parameter groups to fit: any of `"conic"` (A, B, C), `"tilt"` (t1, t2), `"offset"`
+      (c1, c2), `"height"` (c3; not with `"conic"`, see `Rig`), `"focal_length"`, `"principal_point"`,
+      `"distortion"` (k1, k2). The poses are always fitted.
+    - `poses`: start poses (batched `Pose`), instead of `initial_poses`.
+    - `rtol`, `atol`, `max_steps`: of the Levenberg–Marquardt solver.
+    - `max_condition`: a condition number of J above this gives `FitResult.rank_deficient`.
+    - `max_relative_sd`: a standard deviation of A, B or C relative to the estimate above this gives
+      `FitResult.poorly_determined`.
+    - `grid`: `forward_project`'s initial-guess grid.
+
+    **Returns:** a `RigCalibration`.
+    """
+    if visible is None:
+        visible = jnp.ones(jnp.shape(image_points)[:2], dtype=bool)
+    pattern, image_points, visible = _check_inputs(pattern, image_points, visible, "calibrate_rig")
+    names = _names(tuple(fit))
+    k, n = visible.shape
+    p = len(names)
+    if poses is None:
+        poses, used = initial_poses(jax.lax.stop_gradient(init), pattern, image_points, visible)
+    else:
+        used = visible
+    start = jax.lax.stop_gradient(init)
+    x, _, _ = _traced_rays(start, image_points)
+    # the frame of the traced mirror points (unused ones count as the mean point)
+    mean = jnp.sum(jnp.where(used[..., None], x, 0.0), (0, 1)) / jnp.maximum(jnp.sum(used), 1)
+    points = jnp.where(used[..., None], x, mean).reshape(-1, 3)
+    frame = _frame(points, start.centre)
+    scaling = _scaling(start, names, frame.scale, frame.pivot)
+    problem = jax.lax.stop_gradient(
+        _Problem(start, poses.rotation, poses.translation, scaling, pattern, grid)
+    )
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    y0 = (scaling.from_physical(_physical(start, names)), jnp.zeros((k, 6)))
+    # First the rig and poses that best explain the rays (cheap): from the nominal rig a tilt of a degree or
+    # two turns the reflected rays by tens of degrees, and so the central start's poses.
+    rays = optx.least_squares(
+        _ray_space_residuals, solver, y0, args=(problem, image_points, used), max_steps=max_steps, throw=False
+    )
+    rays_ok = jnp.all(jnp.isfinite(rays.value[0])) & jnp.all(jnp.isfinite(rays.value[1]))
+    y0 = jax.tree.map(lambda a, b: jnp.where(rays_ok, a, b), rays.value, y0)
+    solution = optx.least_squares(
+        lambda y, args: _residuals(y[0], y[1], args[0], args[1], args[2]),
+        solver,
+        y0,
+        args=(image_points, used, problem),
+        max_steps=max_steps,
+        throw=False,
+    )
+    u, pose_u = solution.value
+    theta = scaling.to_physical(u)
+    rig = _rebuild(theta, start, names)
+    estimated_poses = _poses(problem, pose_u)
+    lin = _linearise(*jax.lax.stop_gradient((problem, u, pose_u, image_points)), used)
+    used_at_estimate = lin.used
+    m = jnp.sum(used_at_estimate)
+    dof = jnp.maximum(2 * m - p - 6 * k, 1)
+    inverse, pose_inverse, condition = _blocked_inverse(lin)
+    sigma2 = jnp.sum(lin.residuals**2) / dof
+    covariance_u, pose_variance = sigma2 * inverse, sigma2 * pose_inverse
+    to_physical = jax.jacfwd(scaling.to_physical)(jax.lax.stop_gradient(u))
+    covariance = to_physical @ covariance_u @ to_physical.T
+    sd = jnp.sqrt(jnp.diagonal(covariance))
+    length = scaling.conic.length
+    pose_sd = jnp.sqrt(pose_variance) * jnp.array([1.0, 1.0, 1.0, length, length, length])[None, :]
+    if names[:3] == ("A", "B", "C"):
+        abc = jnp.abs(jax.lax.stop_gradient(theta[:3]))
+        relative_sd = sd[:3] / jnp.where(abc > 0, abc, 1.0)
+    else:
+        relative_sd = jnp.zeros(0)
+    result = FitResult.promote(solution.result)
+    result = FitResult.where(condition <= max_condition, result, FitResult.rank_deficient)
+    seen = jnp.all(used_at_estimate == used)
+    result = FitResult.where(seen | (result != FitResult.successful), result, FitResult.not_visible)
+    result = FitResult.where(
+        jnp.all(relative_sd <= max_relative_sd) | (result != FitResult.successful),
+        result,
+        FitResult.poorly_determined,
+    )
+    return RigCalibration(
+        rig,
+        estimated_poses,
+        theta,
+        names,
+        covariance,
+        sd,
+        relative_sd,
+        pose_sd,
+        lin.residuals,
+        jnp.sqrt(jnp.sum(lin.residuals**2) / jnp.maximum(2 * m, 1)),
+        used_at_estimate,
+        condition,
+        result,
+        solution.stats["num_steps"],
+    )
+
+
+@eqx.filter_jit
+def rig_cramer_rao_bound(
+    rig: Rig,
+    pattern: Float[ArrayLike, "n 3"],
+    poses: Pose,
+    sigma: float | Float[ArrayLike, ""],
+    visible: Bool[ArrayLike, "k n"] | None = None,
+    *,
+    fit: tuple[str, ...] = ("conic", "tilt", "offset", "focal_length"),
+    grid: int = 16,
+) -> tuple[Float[Array, "p p"], Float[Array, "k 6"]]:
+    """The Cramér–Rao bound of `calibrate_rig`'s problem at the true rig and poses.
+
+    **Arguments:**
+
+    - `rig`, `poses`: the truth.
+    - `pattern`, `visible`, `fit`, `grid`: as in `calibrate_rig`.
+    - `sigma`: the pixel noise's standard deviation.
+
+    **Returns:** `(bound, pose_variance)`: the rig parameters' bound `(p, p)` in the order of
+    `RigCalibration.names`, and each pose's variance bound `(k, 6)` (rotation vector rad², translation m²).
+    """
+    k = poses.translation.shape[0]
+    n = jnp.shape(pattern)[0]
+    if visible is None:
+        visible = jnp.ones((k, n), dtype=bool)
+    pattern, _, visible = _check_inputs(pattern, jnp.zeros((k, n, 2)), visible, "rig_cramer_rao_bound")
+    names = _names(tuple(fit))
+    problem_scaling = _scaling(rig, names, jnp.asarray(1.0), jnp.asarray(0.0))
+    problem = _Problem(rig, poses.rotation, poses.translation, problem_scaling, pattern, grid)
+    u = problem_scaling.from_physical(_physical(rig, names))
+    lin = _linearise(problem, u, jnp.zeros((k, 6)), jnp.zeros((k, n, 2)), visible)
+    inverse, pose_inverse, _ = _blocked_inverse(lin)
+    to_physical = jax.jacfwd(problem_scaling.to_physical)(u)
+    sigma2 = jnp.asarray(sigma, dtype=float) ** 2
+    return sigma2 * to_physical @ inverse @ to_physical.T, sigma2 * pose_inverse
