@@ -27,8 +27,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._camera import Camera, _check_shape, _float_array
+from ._camera import Camera
 from ._mirrors import Conic
+from ._misc import check_shape, float_array
 from ._reflection import forward_project
 
 
@@ -41,8 +42,8 @@ def rotation_matrix(omega: Float[ArrayLike, "3"]) -> Float[Array, "3 3"]:
 
     **Returns:** the rotation matrix, shape `(3, 3)`.
     """
-    omega = _float_array(omega)
-    _check_shape("omega", omega, (3,))
+    omega = float_array(omega)
+    check_shape("omega", omega, (3,))
     theta2 = omega @ omega
     small = theta2 < 1e-8
     safe2 = jnp.where(small, 1.0, theta2)
@@ -63,8 +64,8 @@ class Pose(eqx.Module):
     - `translation`: shape `(3,)`, metres.
     """
 
-    rotation: Float[Array, "3 3"] = eqx.field(converter=_float_array)
-    translation: Float[Array, "3"] = eqx.field(converter=_float_array)
+    rotation: Float[Array, "*batch 3 3"] = eqx.field(converter=float_array)
+    translation: Float[Array, "*batch 3"] = eqx.field(converter=float_array)
 
     def __check_init__(self):
         if self.rotation.shape[-2:] != (3, 3) or self.translation.shape[-1:] != (3,):
@@ -120,20 +121,20 @@ class Rig(eqx.Module):
     """
 
     mirror: Conic
-    focal_length: Float[Array, ""] = eqx.field(converter=_float_array)
-    principal_point: Float[Array, "2"] = eqx.field(converter=_float_array)
-    pixel_pitch: Float[Array, ""] = eqx.field(converter=_float_array)
-    centre: Float[Array, "3"] = eqx.field(converter=_float_array)
-    tilt: Float[Array, "2"] = eqx.field(converter=_float_array, default=(0.0, 0.0))
-    distortion: Float[Array, "2"] = eqx.field(converter=_float_array, default=(0.0, 0.0))
+    focal_length: Float[Array, ""] = eqx.field(converter=float_array)
+    principal_point: Float[Array, "2"] = eqx.field(converter=float_array)
+    pixel_pitch: Float[Array, ""] = eqx.field(converter=float_array)
+    centre: Float[Array, "3"] = eqx.field(converter=float_array)
+    tilt: Float[Array, "2"] = eqx.field(converter=float_array, default=(0.0, 0.0))
+    distortion: Float[Array, "2"] = eqx.field(converter=float_array, default=(0.0, 0.0))
     base_rotation: Float[Array, "3 3"] = eqx.field(
-        converter=_float_array, default=((1, 0, 0), (0, 1, 0), (0, 0, 1))
+        converter=float_array, default=((1, 0, 0), (0, 1, 0), (0, 0, 1))
     )
     image_size: tuple[int, int] | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
-        _check_shape("tilt", self.tilt, (2,))
-        _check_shape("distortion", self.distortion, (2,))
+        check_shape("tilt", self.tilt, (2,))
+        check_shape("distortion", self.distortion, (2,))
         # the rest is checked by `Camera` when `camera` builds it
 
     @classmethod
@@ -188,7 +189,7 @@ class Rig(eqx.Module):
         q = m / self.focal_length
         r2 = jnp.sum(q * q, axis=-1, keepdims=True)
         k1, k2 = self.distortion[0], self.distortion[1]
-        return self.focal_length * q * (1 + k1 * r2 + k2 * r2 * r2) / self.pixel_pitch + self.principal_point
+        return self.focal_length * q * (1 + k1 * r2 + k2 * r2 * r2) / self.pixel_pitch + self.principal_point[None, :]
 
     def undistort(self, pixels: Float[Array, "n 2"], *, iterations: int = 20) -> Float[Array, "n 2"]:
         """Undistorted metric image points of pixels (the inverse of `distort`, by fixed-point iteration).
@@ -200,7 +201,7 @@ class Rig(eqx.Module):
 
         **Returns:** metric image coordinates, shape `(n, 2)`.
         """
-        q_d = (pixels - self.principal_point) * self.pixel_pitch / self.focal_length
+        q_d = (pixels - self.principal_point[None, :]) * self.pixel_pitch / self.focal_length
         k1, k2 = self.distortion[0], self.distortion[1]
 
         def step(_, q):

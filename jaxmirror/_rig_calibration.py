@@ -32,12 +32,12 @@ import optimistix as optx
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._calibration import _Scaling as _ConicScaling
-from ._camera import safe_norm, unit
-from ._conic_fit import FitResult, _frame
+from ._conic_fit import FitResult
 from ._mirrors import Conic
+from ._misc import CentredFrame, safe_norm, unit
 from ._rig import Pose, Rig, rotation_matrix
 
+_LEVENBERG_MARQUARDT = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
 _GROUPS = {
     "conic": ("A", "B", "C"),
     "tilt": ("t1", "t2"),
@@ -104,33 +104,37 @@ def _rebuild(theta: Float[Array, " p"], rig: Rig, names: tuple[str, ...]) -> Rig
 
 class _Scaling(eqx.Module):
     """Affine map between the solver's dimensionless unknowns and the physical parameters (see the module
-    docstring); the conic as in `calibrate_conic`."""
+    docstring); the conic in the centred frame, as in `calibrate_conic`."""
 
-    conic: _ConicScaling
+    frame: CentredFrame
     units: Float[Array, " p"]
     origin: Float[Array, " p"]
     names: tuple[str, ...] = eqx.field(static=True)
 
+    @property
+    def length(self) -> Float[Array, ""]:
+        return self.frame.scale
+
     def to_physical(self, u: Float[Array, " p"]) -> Float[Array, " p"]:
         theta = self.origin + u * self.units
         if self.names[:3] == ("A", "B", "C"):
-            theta = theta.at[:3].set(self.conic.to_physical(u[:3]))
+            theta = theta.at[:3].set(self.frame.physical(u[:3]))
         return theta
 
     def from_physical(self, theta: Float[Array, " p"]) -> Float[Array, " p"]:
         u = (theta - self.origin) / self.units
         if self.names[:3] == ("A", "B", "C"):
-            u = u.at[:3].set(self.conic.from_physical(theta[:3]))
+            u = u.at[:3].set(self.frame.local(theta[0], theta[1], theta[2]))
         return u
 
 
-def _scaling(rig: Rig, names: tuple[str, ...], length: Array, pivot: Array) -> _Scaling:
+def _scaling(rig: Rig, names: tuple[str, ...], frame: CentredFrame) -> _Scaling:
     f = rig.focal_length
+    length = frame.scale
     units = {"t1": 1.0, "t2": 1.0, "c1": length, "c2": length, "c3": length, "f": f, "k1": 1.0, "k2": 1.0}
     units |= {"u0": f / rig.pixel_pitch, "v0": f / rig.pixel_pitch, "A": 1.0, "B": 1.0, "C": 1.0}
     theta0 = _physical(rig, names)
-    conic = _ConicScaling(pivot, length, f, theta0[:3], ("A", "B", "C"))
-    return _Scaling(conic, jnp.stack([jnp.asarray(units[n], float) for n in names]), theta0, names)
+    return _Scaling(frame, jnp.stack([jnp.asarray(units[n], float) for n in names]), theta0, names)
 
 
 class _Problem(eqx.Module):
@@ -148,12 +152,12 @@ def _view(problem: _Problem, rotation, translation, u: Float[Array, " 6"]) -> Fl
     """One view's pattern points in the mirror's frame, for its pose unknowns (a rotation vector about the
     start, a translation from it in units of ℓ)."""
     r = rotation_matrix(u[:3]) @ rotation
-    return problem.pattern @ r.T + (translation + problem.scaling.conic.length * u[3:])[None, :]
+    return problem.pattern @ r.T + (translation + problem.scaling.length * u[3:])[None, :]
 
 
 def _poses(problem: _Problem, pose_u: Float[Array, "k 6"]) -> Pose:
     rotations = jax.vmap(lambda r, u: rotation_matrix(u[:3]) @ r)(problem.rotations, pose_u)
-    return Pose(rotations, problem.translations + problem.scaling.conic.length * pose_u[:, 3:])
+    return Pose(rotations, problem.translations + problem.scaling.length * pose_u[:, 3:])
 
 
 def _pixels(problem: _Problem, u: Float[Array, " p"], scene: Float[Array, "m 3"]):
@@ -359,7 +363,7 @@ def _ray_space_residuals(y, args):
     offset = scene - x
     perpendicular = offset - jnp.sum(offset * d, -1, keepdims=True) * d
     keep = (used & hit)[..., None]
-    return jnp.where(keep, perpendicular / problem.scaling.conic.length, 0.0).reshape(-1)
+    return jnp.where(keep, perpendicular / problem.scaling.length, 0.0).reshape(-1)
 
 
 class RigCalibration(eqx.Module):
@@ -386,7 +390,7 @@ class RigCalibration(eqx.Module):
     - `result`: a `FitResult`: the solver's, `rank_deficient` where J has no full rank, `not_visible` where
       an observed point is not seen at the estimate, `poorly_determined` where a `relative_sd` exceeds
       `max_relative_sd`.
-    - `num_steps`: the solver's steps.
+    - `num_steps`: the solver's steps, both stages (ray space, then reprojection) together.
     """
 
     rig: Rig
@@ -439,12 +443,12 @@ def calibrate_rig(
     *,
     fit: tuple[str, ...] = ("conic", "tilt", "offset", "focal_length"),
     poses: Pose | None = None,
-    rtol: float = 1e-10,
-    atol: float = 1e-10,
-    max_steps: int = 100,
+    solver: optx.AbstractLeastSquaresSolver = _LEVENBERG_MARQUARDT,
+    max_steps: int = 256,
     max_condition: float = 1e12,
     max_relative_sd: float = 0.5,
     grid: int = 16,
+    throw: bool = True,
 ) -> RigCalibration:
     """Calibrate a catadioptric rig from K views of a planar pattern: the conic, the mirror pose, the
     intrinsics asked for, and each view's 6-dof pattern pose.
@@ -464,13 +468,19 @@ def calibrate_rig(
       (c1, c2), `"height"` (c3; not with `"conic"`, see `Rig`), `"focal_length"`, `"principal_point"`,
       `"distortion"` (k1, k2). The poses are always fitted.
     - `poses`: start poses (batched `Pose`), instead of `initial_poses`.
-    - `rtol`, `atol`, `max_steps`: of the Levenberg–Marquardt solver.
+    - `solver`: the optimistix least-squares solver of both stages (default Levenberg–Marquardt,
+      `rtol = atol = 1e-10`, over the dimensionless unknowns).
+    - `max_steps`: the step limit of each stage.
     - `max_condition`: a condition number of J above this gives `FitResult.rank_deficient`.
     - `max_relative_sd`: a standard deviation of A, B or C relative to the estimate above this gives
       `FitResult.poorly_determined`.
     - `grid`: `forward_project`'s initial-guess grid.
+    - `throw`: raise (as optimistix does) when `result` is not `FitResult.successful`; `False` returns the
+      `RigCalibration` with its `result` (under `vmap`, for example).
 
-    **Returns:** a `RigCalibration`.
+    **Returns:** a `RigCalibration`. A sphere is symmetric about every axis through its centre, so its tilt
+    and offset are one freedom (a rotation of the camera about the centre): fit one of them, or the result is
+    `FitResult.rank_deficient`.
     """
     if visible is None:
         visible = jnp.ones(jnp.shape(image_points)[:2], dtype=bool)
@@ -487,12 +497,11 @@ def calibrate_rig(
     # the frame of the traced mirror points (unused ones count as the mean point)
     mean = jnp.sum(jnp.where(used[..., None], x, 0.0), (0, 1)) / jnp.maximum(jnp.sum(used), 1)
     points = jnp.where(used[..., None], x, mean).reshape(-1, 3)
-    frame = _frame(points, start.centre)
-    scaling = _scaling(start, names, frame.scale, frame.pivot)
+    frame = CentredFrame.of(points, start.centre)
+    scaling = _scaling(start, names, frame)
     problem = jax.lax.stop_gradient(
         _Problem(start, poses.rotation, poses.translation, scaling, pattern, grid)
     )
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
     y0 = (scaling.from_physical(_physical(start, names)), jnp.zeros((k, 6)))
     # First the rig and poses that best explain the rays (cheap): from the nominal rig a tilt of a degree or
     # two turns the reflected rays by tens of degrees, and so the central start's poses.
@@ -523,7 +532,7 @@ def calibrate_rig(
     to_physical = jax.jacfwd(scaling.to_physical)(jax.lax.stop_gradient(u))
     covariance = to_physical @ covariance_u @ to_physical.T
     sd = jnp.sqrt(jnp.diagonal(covariance))
-    length = scaling.conic.length
+    length = scaling.length
     pose_sd = jnp.sqrt(pose_variance) * jnp.array([1.0, 1.0, 1.0, length, length, length])[None, :]
     if names[:3] == ("A", "B", "C"):
         abc = jnp.abs(jax.lax.stop_gradient(theta[:3]))
@@ -539,7 +548,7 @@ def calibrate_rig(
         result,
         FitResult.poorly_determined,
     )
-    return RigCalibration(
+    calibration = RigCalibration(
         rig,
         estimated_poses,
         theta,
@@ -553,8 +562,11 @@ def calibrate_rig(
         used_at_estimate,
         condition,
         result,
-        solution.stats["num_steps"],
+        rays.stats["num_steps"] + solution.stats["num_steps"],
     )
+    if throw:
+        calibration = result.error_if(calibration, result != FitResult.successful)
+    return calibration
 
 
 @eqx.filter_jit
@@ -585,7 +597,7 @@ def rig_cramer_rao_bound(
         visible = jnp.ones((k, n), dtype=bool)
     pattern, _, visible = _check_inputs(pattern, jnp.zeros((k, n, 2)), visible, "rig_cramer_rao_bound")
     names = _names(tuple(fit))
-    problem_scaling = _scaling(rig, names, jnp.asarray(1.0), jnp.asarray(0.0))
+    problem_scaling = _scaling(rig, names, CentredFrame(jnp.asarray(0.0), jnp.asarray(1.0)))
     problem = _Problem(rig, poses.rotation, poses.translation, problem_scaling, pattern, grid)
     u = problem_scaling.from_physical(_physical(rig, names))
     lin = _linearise(problem, u, jnp.zeros((k, 6)), jnp.zeros((k, n, 2)), visible)

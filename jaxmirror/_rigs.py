@@ -223,10 +223,10 @@ def random_views(
     key: Array,
     count: int,
     *,
-    distance: tuple[float, float] = (0.11, 0.15),
-    height: tuple[float, float] = (-0.06, -0.01),
-    target: float = 0.075,
-    wobble: float = 0.25,
+    distance: tuple[float, float] = (0.08, 0.16),
+    height: tuple[float, float] = (-0.08, 0.12),
+    target: float = 0.07,
+    wobble: float = 0.4,
 ) -> Pose:
     """Random poses of a planar pattern around a rig whose mirror sits above the camera on the x3 axis.
 

@@ -4,6 +4,7 @@ parameters, and `calibrate_rig` on a planar pattern of unknown pose seen in seve
 Data come from `forward_project` (an independent Newton solve of the reflection law); the truth is the rig
 that generated them."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -61,3 +62,175 @@ def test_default_starts_reach_mirrors_beyond_the_scene(name):
         [fit.conic.A, fit.conic.B, fit.conic.C], [mirror.A, mirror.B, mirror.C], rtol=1e-8, atol=0
     )
     np.testing.assert_allclose(fit.mirror_points, projection.mirror_points, atol=1e-10)
+
+
+# --- the rig's geometry as parameters -------------------------------------------------------------------
+
+
+def test_rotation_matrix_against_scipy():
+    """Rodrigues' formula against scipy's rotation vectors, including the Taylor branch near zero."""
+    from scipy.spatial.transform import Rotation
+
+    for omega in ([0.3, -0.2, 0.5], [1e-5, 2e-5, -1e-5], [0.0, 0.0, 0.0], [0.0, 2.5, 0.1]):
+        np.testing.assert_allclose(
+            jm.rotation_matrix(jnp.array(omega)), Rotation.from_rotvec(omega).as_matrix(), atol=1e-14
+        )
+    # finite derivatives at zero: d/dω (R e1) = [e1]×ᵀ ... i.e. the cross-product matrix
+    jacobian = jax.jacfwd(lambda w: jm.rotation_matrix(w)[:, 0])(jnp.zeros(3))
+    np.testing.assert_allclose(jacobian, [[0, 0, 0], [0, 0, 1], [0, -1, 0]], atol=1e-15)
+
+
+def test_distortion_round_trip():
+    """`undistort` inverts `distort` (fixed-point iteration), and zero coefficients leave pinhole pixels."""
+    rig = rigs.tilted_rig("ellipsoid", distortion=(-0.08, 0.02))
+    m = jnp.array([[1e-3, -2e-3], [3e-3, 2.5e-3], [0.0, 0.0], [-4e-3, 1e-3]])
+    np.testing.assert_allclose(rig.undistort(rig.distort(m), iterations=40), m, atol=1e-15)
+    plain = rigs.tilted_rig("ellipsoid")
+    np.testing.assert_allclose(plain.distort(m), jax.vmap(plain.camera.metric_to_pixel)(m), atol=1e-9)
+
+
+def test_rig_gradients_against_finite_differences():
+    """∂pixels/∂(tilt, offset, height, focal length, principal point, distortion) through `Rig.project`
+    (forward_project's implicit derivatives, the rotation, the lens) against central differences."""
+    rig = rigs.tilted_rig("hyperboloid", tilt=(0.02, -0.01), offset=(0.003, 0.001), distortion=(-0.05, 0.01))
+    scene = rigs.checkerboard(3, 2, 0.03) @ jm.rotation_matrix(jnp.array([1.2, 0.3, 0.0])).T + jnp.array(
+        [0.12, 0.02, 0.02]
+    )
+
+    def pixels(theta):
+        r = eqx.tree_at(
+            lambda r: (r.tilt, r.centre, r.focal_length, r.principal_point, r.distortion),
+            rig,
+            (theta[0:2], theta[2:5], theta[5], theta[6:8], theta[8:10]),
+        )
+        projection = r.project(scene)
+        return projection.pixels.reshape(-1), projection.ok
+
+    theta = jnp.concatenate([rig.tilt, rig.centre, rig.focal_length[None], rig.principal_point, rig.distortion])
+    assert bool(jnp.all(pixels(theta)[1]))
+    jacobian = jax.jacfwd(lambda t: pixels(t)[0])(theta)
+    reverse = jax.jacrev(lambda t: pixels(t)[0])(theta)
+    np.testing.assert_allclose(reverse, jacobian, rtol=1e-9, atol=1e-9)
+    steps = jnp.array([1e-6, 1e-6, 1e-7, 1e-7, 1e-7, 1e-8, 1e-3, 1e-3, 1e-5, 1e-5])
+    for i in range(theta.shape[0]):
+        e = jnp.zeros_like(theta).at[i].set(steps[i])
+        fd = (pixels(theta + e)[0] - pixels(theta - e)[0]) / (2 * steps[i])
+        scale = float(jnp.max(jnp.abs(fd)))
+        assert scale > 0
+        np.testing.assert_allclose(jacobian[:, i], fd, atol=1e-5 * scale, err_msg=f"parameter {i}")
+
+
+# --- calibrate_rig ----------------------------------------------------------------------------------------
+
+_VIEWS = 6
+
+
+def _observe(rig, poses, pattern):
+    scene = jax.vmap(lambda r, t: pattern @ r.T + t)(poses.rotation, poses.translation)
+    projection = rig.project(scene.reshape(-1, 3))
+    return projection.pixels.reshape(_VIEWS, -1, 2), projection.ok.reshape(_VIEWS, -1)
+
+
+def _truth(rig, names):
+    values = {
+        "A": rig.mirror.A,
+        "B": rig.mirror.B,
+        "C": rig.mirror.C,
+        "t1": rig.tilt[0],
+        "t2": rig.tilt[1],
+        "c1": rig.centre[0],
+        "c2": rig.centre[1],
+        "c3": rig.centre[2],
+        "f": rig.focal_length,
+        "u0": rig.principal_point[0],
+        "v0": rig.principal_point[1],
+        "k1": rig.distortion[0],
+        "k2": rig.distortion[1],
+    }
+    return jnp.stack([values[n] for n in names])
+
+
+_FAMILIES = {
+    # name: (mirror, tilt, offset)
+    "ellipsoid-tilted-off-axis": ("ellipsoid", (0.02, -0.03), (0.003, -0.002)),
+    "hyperboloid-tilted-off-axis": ("hyperboloid", (-0.04, 0.01), (0.005, 0.004)),
+    "paraboloid-on-axis": ("paraboloid", (0.0, 0.0), (0.0, 0.0)),
+    "ellipsoid-far-tilted": ("ellipsoid", (0.05, 0.0), (0.0, 0.003)),
+}
+
+
+@pytest.mark.parametrize("name", list(_FAMILIES))
+def test_calibrate_rig_noise_free_recovers_every_parameter(name):
+    """Noise-free pixels of a 9 × 6 checkerboard in 6 views of unknown pose: from the nominal (untilted,
+    on-axis) rig and no poses, the conic, tilt, offset, focal length and every pose are recovered to 1e-8."""
+    mirror, tilt, offset = _FAMILIES[name]
+    truth = rigs.tilted_rig(mirror, tilt=tilt, offset=offset)
+    pattern = rigs.checkerboard()
+    poses = rigs.random_views(jax.random.key(1), _VIEWS)
+    if name == "ellipsoid-far-tilted":
+        # the pattern beyond the mirror's height, farther away: the mirror seen nearer than the scene
+        poses = rigs.random_views(jax.random.key(2), _VIEWS, distance=(0.2, 0.3), height=(0.0, 0.15))
+    pixels, visible = _observe(truth, poses, pattern)
+    assert int(jnp.sum(visible)) > 0.8 * visible.size
+    nominal = rigs.tilted_rig(mirror)
+    fit = jm.calibrate_rig(nominal, pattern, pixels, visible, throw=False)
+    assert fit.result == jm.FitResult.successful, fit.result
+    truth_values = _truth(truth, fit.names)
+    # relative to the value, or to 1 mm / 1 mrad for the zero ones
+    np.testing.assert_allclose(
+        fit.parameters, truth_values, rtol=1e-8, atol=1e-11, err_msg=str(fit.names)
+    )
+    np.testing.assert_allclose(fit.poses.translation, poses.translation, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(fit.poses.rotation, poses.rotation, rtol=0, atol=1e-9)
+    assert float(fit.rms_residual) < 1e-8
+    assert bool(jnp.all(fit.used == visible))
+
+
+def test_calibrate_rig_sphere_tilt_and_offset_is_rank_deficient():
+    """A sphere is symmetric about every axis through its centre: tilt and offset are then one freedom, and
+    calibrate_rig says so instead of returning an arbitrary split of them."""
+    truth = rigs.tilted_rig("sphere", tilt=(0.02, 0.0), offset=(0.002, 0.0))
+    pattern = rigs.checkerboard()
+    poses = rigs.random_views(jax.random.key(1), _VIEWS)
+    pixels, visible = _observe(truth, poses, pattern)
+    fit = jm.calibrate_rig(rigs.tilted_rig("sphere"), pattern, pixels, visible, throw=False)
+    assert fit.result == jm.FitResult.rank_deficient
+    assert float(fit.condition_number) > 1e12
+
+
+def test_calibrate_rig_sphere_and_full_intrinsics():
+    """The sphere without the tilt, and every intrinsic (principal point, two-coefficient distortion) with the
+    conic and offset: recovered to 1e-8 from the nominal rig."""
+    truth = rigs.tilted_rig("sphere", offset=(0.004, -0.003), distortion=(-0.06, 0.015))
+    truth = eqx.tree_at(lambda r: (r.principal_point, r.focal_length), truth, (jnp.array([515.0, 508.0]), jnp.array(8.1e-3)))
+    pattern = rigs.checkerboard()
+    poses = rigs.random_views(jax.random.key(3), _VIEWS)
+    pixels, visible = _observe(truth, poses, pattern)
+    fit = jm.calibrate_rig(
+        rigs.tilted_rig("sphere"),
+        pattern,
+        pixels,
+        visible,
+        fit=("conic", "offset", "focal_length", "principal_point", "distortion"),
+        throw=False,
+    )
+    assert fit.result == jm.FitResult.successful, fit.result
+    np.testing.assert_allclose(fit.parameters, _truth(truth, fit.names), rtol=1e-8, atol=1e-11)
+
+
+def test_calibrate_rig_noisy_statistics():
+    """At 0.5 px noise the estimate lies within a few standard deviations of the truth, its covariance's
+    standard deviations agree with the Cramér–Rao bound at the truth."""
+    truth = rigs.tilted_rig("hyperboloid", tilt=(-0.04, 0.01), offset=(0.005, 0.004))
+    pattern = rigs.checkerboard()
+    poses = rigs.random_views(jax.random.key(1), _VIEWS)
+    pixels, visible = _observe(truth, poses, pattern)
+    noisy = pixels + 0.5 * jax.random.normal(jax.random.key(7), pixels.shape)
+    fit = jm.calibrate_rig(rigs.tilted_rig("hyperboloid"), pattern, noisy, visible, throw=False)
+    assert fit.result == jm.FitResult.successful, fit.result
+    assert 0.35 < float(fit.rms_residual) < 0.6
+    z = (fit.parameters - _truth(truth, fit.names)) / fit.sd
+    assert float(jnp.max(jnp.abs(z))) < 4.5, z
+    bound, pose_variance = jm.rig_cramer_rao_bound(truth, pattern, poses, 0.5, visible)
+    np.testing.assert_allclose(fit.sd, jnp.sqrt(jnp.diagonal(bound)), rtol=0.2)
+    np.testing.assert_allclose(fit.pose_sd, jnp.sqrt(pose_variance), rtol=0.2)
