@@ -9,12 +9,20 @@ projection computed either
   `benchmarks/forward_projection.py`), or
 - by the jitted `jaxmirror.forward_project`, called once per evaluation from numpy.
 
-    python -m benchmarks.calibration [--quick]
+The rig problem (`--rig`, also run by default after the conic): a tilted, off-axis hyperboloid rig, a 9 × 6
+checkerboard in 10 views of unknown pose (540 corners), 0.5 px noise; the conic, tilt, offset, focal length
+and the 60 pose unknowns. `jaxmirror.calibrate_rig` against `scipy.optimize.least_squares` (trust-region
+reflective, finite differences grouped by the Jacobian's sparsity, `jac_sparsity`: the rig columns dense,
+each view's six pose columns touching only its own rows) driving the same jitted projection (`Rig.project`),
+both from the same start (the nominal rig, `initial_poses`).
+
+    python -m benchmarks.calibration [--quick] [--rig-only]
 """
 
 import argparse
 import time
 
+import equinox as eqx
 import jax
 
 jax.config.update("jax_enable_x64", True)
@@ -46,10 +54,101 @@ def scipy_calibration(camera, observed, scene, init, project, grid: int):
     return least_squares(residuals, x0, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10)
 
 
+def rig_benchmark(quick: bool) -> None:
+    """calibrate_rig against scipy's sparse-Jacobian least_squares on the same jitted projection."""
+    from scipy.sparse import lil_matrix
+
+    views = 4 if quick else 10
+    rigs = jm.rigs
+    truth = rigs.tilted_rig("hyperboloid", tilt=(0.035, -0.017), offset=(0.003, 0.002))
+    nominal = rigs.tilted_rig("hyperboloid")
+    pattern = rigs.checkerboard()
+    n = pattern.shape[0]
+    poses = rigs.random_views(jax.random.key(1), views)
+    scene = jax.vmap(lambda r, t: pattern @ r.T + t[None, :])(poses.rotation, poses.translation)
+    projection = truth.project(scene.reshape(-1, 3))
+    clean = projection.pixels.reshape(views, n, 2)
+    visible = projection.ok.reshape(views, n)
+    observed = clean + 0.5 * jax.random.normal(jax.random.key(0), clean.shape)
+    start, used = jm.initial_poses(nominal, pattern, observed, visible)
+
+    run = lambda: jm.calibrate_rig(nominal, pattern, observed, visible, poses=start, throw=False)
+    t_jax = best_time(run, repeats=3)
+    calibration = run()
+
+    # scipy: x = (A, B, C, t1, t2, c1, c2, f, then per view a rotation vector about the start and a translation)
+    def rig_of(theta):
+        return eqx.tree_at(
+            lambda r: (r.mirror, r.tilt, r.centre, r.focal_length),
+            nominal,
+            (
+                jm.Conic(theta[0], theta[1], theta[2], opening=nominal.mirror.opening),
+                theta[3:5],
+                jnp.stack([theta[5], theta[6], nominal.centre[2]]),
+                theta[7],
+            ),
+        )
+
+    @jax.jit
+    def residuals_jax(x):
+        rig = rig_of(x[:8])
+        v = x[8:].reshape(views, 6)
+        rot = jax.vmap(lambda w, r: jm.rotation_matrix(w) @ r)(v[:, :3], start.rotation)
+        pts = jax.vmap(lambda r, t: pattern @ r.T + t[None, :])(rot, v[:, 3:])
+        pr = rig.project(pts.reshape(-1, 3))
+        ok = (pr.ok.reshape(views, n) & used)[:, :, None]
+        return jnp.where(ok, pr.pixels.reshape(views, n, 2) - observed, 0.0).reshape(-1)
+
+    m = nominal.mirror
+    x0 = np.concatenate(
+        [
+            [float(m.A), float(m.B), float(m.C), 0.0, 0.0, 0.0, 0.0, float(nominal.focal_length)],
+            np.concatenate([np.zeros((views, 3)), np.asarray(start.translation)], 1).ravel(),
+        ]
+    )
+    sparsity = lil_matrix((2 * views * n, 8 + 6 * views), dtype=int)
+    sparsity[:, :8] = 1
+    for k in range(views):
+        sparsity[2 * n * k : 2 * n * (k + 1), 8 + 6 * k : 14 + 6 * k] = 1
+    fun = lambda x: np.asarray(residuals_jax(jnp.asarray(x)))
+    fun(x0)  # compile
+    begin = time.perf_counter()
+    fit = least_squares(
+        fun, x0, jac_sparsity=sparsity, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, method="trf"
+    )
+    t_scipy = time.perf_counter() - begin
+
+    truth_theta = np.array(
+        [float(v) for v in (truth.mirror.A, truth.mirror.B, truth.mirror.C, *truth.tilt, *truth.centre[:2])]
+        + [float(truth.focal_length)]
+    )
+    theta = np.asarray(calibration.parameters)
+    print(
+        f"\nrig: {views} views x {n} corners, tilted off-axis hyperboloid, 0.5 px noise; {theta.shape[0]} rig "
+        f"+ {6 * views} pose unknowns"
+    )
+    print(
+        f"jaxmirror.calibrate_rig: {calibration.result}, {int(calibration.num_steps)} steps, rms "
+        f"{float(calibration.rms_residual):.4f} px; |error| / sd {np.round(np.abs(theta - truth_theta) / np.asarray(calibration.sd), 2)}"
+    )
+    rms_scipy = float(np.sqrt(np.sum(fit.fun**2) / (2 * int(np.sum(used)))))
+    print(
+        f"scipy least_squares (jac_sparsity): status {fit.status}, {fit.nfev} evaluations, {fit.njev} Jacobians, "
+        f"rms {rms_scipy:.4f} px, max |Δθ| / sd vs jaxmirror "
+        f"{np.max(np.abs(fit.x[:8] - theta) / np.asarray(calibration.sd)):.1e}"
+    )
+    reference = "scipy least_squares, jac_sparsity, jitted Rig.project"
+    print_table([(reference, t_scipy), ("jaxmirror.calibrate_rig (jit)", t_jax)], reference=reference)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m benchmarks.calibration", description=__doc__)
-    p.add_argument("--quick", action="store_true", help="fewer scene points")
+    p.add_argument("--quick", action="store_true", help="fewer scene points and views")
+    p.add_argument("--rig-only", action="store_true", help="only the rig problem")
     args = p.parse_args(argv)
+    if args.rig_only:
+        rig_benchmark(args.quick)
+        return
     n = 40 if args.quick else 200
     grid = 16
 
@@ -99,6 +198,7 @@ def main(argv=None):
         ],
         reference=reference,
     )
+    rig_benchmark(args.quick)
 
 
 if __name__ == "__main__":

@@ -8,4 +8,5 @@ EXPERIMENTS: tuple[str, ...] = (
     "weight_fitting",
     "recovery_paper",
     "conic_noise",
+    "rig_calibration",
 )

@@ -93,9 +93,8 @@ def test_rig_gradients_against_finite_differences():
     """∂pixels/∂(tilt, offset, height, focal length, principal point, distortion) through `Rig.project`
     (forward_project's implicit derivatives, the rotation, the lens) against central differences."""
     rig = rigs.tilted_rig("hyperboloid", tilt=(0.02, -0.01), offset=(0.003, 0.001), distortion=(-0.05, 0.01))
-    scene = rigs.checkerboard(3, 2, 0.03) @ jm.rotation_matrix(jnp.array([1.2, 0.3, 0.0])).T + jnp.array(
-        [0.12, 0.02, 0.02]
-    )
+    scene = rigs.checkerboard(3, 2, 0.03) @ jm.rotation_matrix(jnp.array([1.2, 0.3, 0.0])).T
+    scene = scene + jnp.array([[0.12, 0.02, 0.02]])
 
     def pixels(theta):
         r = eqx.tree_at(
@@ -126,7 +125,7 @@ _VIEWS = 6
 
 
 def _observe(rig, poses, pattern):
-    scene = jax.vmap(lambda r, t: pattern @ r.T + t)(poses.rotation, poses.translation)
+    scene = jax.vmap(lambda r, t: pattern @ r.T + t[None, :])(poses.rotation, poses.translation)
     projection = rig.project(scene.reshape(-1, 3))
     return projection.pixels.reshape(_VIEWS, -1, 2), projection.ok.reshape(_VIEWS, -1)
 
