@@ -161,9 +161,7 @@ def main(argv=None):
     rows = []
     for i, (spec, views, sigma) in enumerate(progress(cells, "rig calibration")):
         ignore = (spec[1] != (0.0, 0.0)) and (sigma == GOAL_SIGMA) and views == max(size["views"])
-        rows.append(
-            _cell(spec, views, sigma, trials, args.seed + i, calibrate, calibrate_no_tilt, ignore)
-        )
+        rows.append(_cell(spec, views, sigma, trials, args.seed + i, calibrate, calibrate_no_tilt, ignore))
     columns = list(dict.fromkeys(k for r in rows for k in r))
     write_csv(args.out / "rig_calibration.csv", [{k: r.get(k, "") for k in columns} for r in rows])
     names = _names(FIT)

@@ -189,7 +189,10 @@ class Rig(eqx.Module):
         q = m / self.focal_length
         r2 = jnp.sum(q * q, axis=-1, keepdims=True)
         k1, k2 = self.distortion[0], self.distortion[1]
-        return self.focal_length * q * (1 + k1 * r2 + k2 * r2 * r2) / self.pixel_pitch + self.principal_point[None, :]
+        return (
+            self.focal_length * q * (1 + k1 * r2 + k2 * r2 * r2) / self.pixel_pitch
+            + self.principal_point[None, :]
+        )
 
     def undistort(self, pixels: Float[Array, "n 2"], *, iterations: int = 20) -> Float[Array, "n 2"]:
         """Undistorted metric image points of pixels (the inverse of `distort`, by fixed-point iteration).

@@ -18,6 +18,15 @@ poses: each observed pixel is traced back through the nominal rig (camera ray, m
 Treating a view's rays as if they met in one point (their least-squares intersection, the central
 approximation), the pattern's plane-to-ray homography gives its pose by a linear solve (DLT); the pose is
 then refined on the non-central rays themselves (point-to-ray distances, Levenberg–Marquardt per view).
+From the nominal rig a tilt of a degree or two turns the reflected rays far enough that these poses are
+centimetres off, so a first solve over every unknown minimises the point-to-ray distances of the rays traced
+back through the rig of the unknowns (cheap: no forward projection), and the reprojection solve starts where
+it ends (noise-free, it ends at the truth and the second solve takes a step).
+
+Gauge. A rotation of the whole scene about the mirror axis changes no image: `Rig`'s rotation is the swing
+`exp([t1, t2, 0]×)` (no twist about the axis), which picks one member of each such family. A sphere is
+symmetric about every axis through its centre: its tilt and offset are then one freedom (fit one), and with
+the conic free the camera height c3 is one with B and C (`fit` refuses both).
 
 Unknowns are scaled as in `calibrate_conic`: the conic in the centred frame of the mirror points, lengths in
 units of their RMS radius ℓ, the focal length relative to its start, the principal point in units of

@@ -105,7 +105,9 @@ def test_rig_gradients_against_finite_differences():
         projection = r.project(scene)
         return projection.pixels.reshape(-1), projection.ok
 
-    theta = jnp.concatenate([rig.tilt, rig.centre, rig.focal_length[None], rig.principal_point, rig.distortion])
+    theta = jnp.concatenate(
+        [rig.tilt, rig.centre, rig.focal_length[None], rig.principal_point, rig.distortion]
+    )
     assert bool(jnp.all(pixels(theta)[1]))
     jacobian = jax.jacfwd(lambda t: pixels(t)[0])(theta)
     reverse = jax.jacrev(lambda t: pixels(t)[0])(theta)
@@ -176,9 +178,7 @@ def test_calibrate_rig_noise_free_recovers_every_parameter(name):
     assert fit.result == jm.FitResult.successful, fit.result
     truth_values = _truth(truth, fit.names)
     # relative to the value, or to 1 mm / 1 mrad for the zero ones
-    np.testing.assert_allclose(
-        fit.parameters, truth_values, rtol=1e-8, atol=1e-11, err_msg=str(fit.names)
-    )
+    np.testing.assert_allclose(fit.parameters, truth_values, rtol=1e-8, atol=1e-11, err_msg=str(fit.names))
     np.testing.assert_allclose(fit.poses.translation, poses.translation, rtol=0, atol=1e-10)
     np.testing.assert_allclose(fit.poses.rotation, poses.rotation, rtol=0, atol=1e-9)
     assert float(fit.rms_residual) < 1e-8
@@ -197,20 +197,22 @@ def test_calibrate_rig_sphere_tilt_and_offset_is_rank_deficient():
     assert float(fit.condition_number) > 1e12
 
 
-def test_calibrate_rig_sphere_and_full_intrinsics():
-    """The sphere without the tilt, and every intrinsic (principal point, two-coefficient distortion) with the
-    conic and offset: recovered to 1e-8 from the nominal rig."""
-    truth = rigs.tilted_rig("sphere", offset=(0.004, -0.003), distortion=(-0.06, 0.015))
-    truth = eqx.tree_at(lambda r: (r.principal_point, r.focal_length), truth, (jnp.array([515.0, 508.0]), jnp.array(8.1e-3)))
+def test_calibrate_rig_with_distortion():
+    """A lens with two-coefficient radial distortion: the conic, tilt, offset, focal length and (k1, k2)
+    recovered to 1e-8 from the nominal, distortion-free rig."""
+    truth = rigs.tilted_rig(
+        "hyperboloid", tilt=(0.01, 0.03), offset=(0.004, -0.003), distortion=(-0.06, 0.015)
+    )
+    truth = eqx.tree_at(lambda r: r.focal_length, truth, jnp.array(8.1e-3))
     pattern = rigs.checkerboard()
     poses = rigs.random_views(jax.random.key(3), _VIEWS)
     pixels, visible = _observe(truth, poses, pattern)
     fit = jm.calibrate_rig(
-        rigs.tilted_rig("sphere"),
+        rigs.tilted_rig("hyperboloid"),
         pattern,
         pixels,
         visible,
-        fit=("conic", "offset", "focal_length", "principal_point", "distortion"),
+        fit=("conic", "tilt", "offset", "focal_length", "distortion"),
         throw=False,
     )
     assert fit.result == jm.FitResult.successful, fit.result
