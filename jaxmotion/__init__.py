@@ -4,6 +4,7 @@ jaxmotion loads BVH and ASF/AMC clips, computes whole-body momentum from a segme
 frame distances (Kovar's point cloud, momentum, hybrid), and builds, measures and learns motion graphs.
 """
 
+from . import _cache
 from ._alignment import Alignment as Alignment
 from ._alignment import floor_alignment as floor_alignment
 from ._alignment import rotate_y as rotate_y
@@ -19,6 +20,11 @@ from ._body import body_model as body_model
 from ._body import skeleton_bones as skeleton_bones
 from ._bvh import read_bvh as read_bvh
 from ._bvh import write_bvh as write_bvh
+from ._cache import CACHE_DIR_ENV_VAR as CACHE_DIR_ENV_VAR
+from ._cache import NO_CACHE_ENV_VAR as NO_CACHE_ENV_VAR
+from ._cache import cache_dir as cache_dir
+from ._cache import disable_compilation_cache as disable_compilation_cache
+from ._cache import enable_compilation_cache as enable_compilation_cache
 from ._clip_database import ClipDatabase as ClipDatabase
 from ._clip_database import clip_database as clip_database
 from ._clips import at_rate as at_rate
@@ -44,11 +50,24 @@ from ._graph import strongly_connected_components as strongly_connected_componen
 from ._io import load as load
 from ._kinematics import end_site_positions as end_site_positions
 from ._kinematics import forward_kinematics as forward_kinematics
+from ._library import Library as Library
+from ._library import leg_length as leg_length
+from ._library import load_library as load_library
 from ._momentum import Momentum as Momentum
 from ._momentum import momentum as momentum
 from ._motion import Motion as Motion
 from ._motion import Skeleton as Skeleton
 from ._path import follow_path as follow_path
+from ._path_search import EdgeTrajectories as EdgeTrajectories
+from ._path_search import PathFollowing as PathFollowing
+from ._path_search import TurningLimits as TurningLimits
+from ._path_search import WalkSearch as WalkSearch
+from ._path_search import branch_and_bound_walk as branch_and_bound_walk
+from ._path_search import edge_trajectories as edge_trajectories
+from ._path_search import place_on_path as place_on_path
+from ._path_search import search_walk as search_walk
+from ._path_search import turning_limits as turning_limits
+from ._path_search import walk_error as walk_error
 from ._rotations import axis_rotation as axis_rotation
 from ._rotations import euler_to_matrix as euler_to_matrix
 from ._rotations import matrix_to_euler as matrix_to_euler
@@ -57,6 +76,8 @@ from ._rotations import quaternion_to_matrix as quaternion_to_matrix
 from ._rotations import rotation_exp as rotation_exp
 from ._rotations import rotation_log as rotation_log
 from ._rotations import slerp as slerp
+from ._sparse_transitions import TransitionSet as TransitionSet
+from ._sparse_transitions import sparse_transitions as sparse_transitions
 from ._sweep import SweepResult as SweepResult
 from ._sweep import ThresholdGrid as ThresholdGrid
 from ._sweep import report_configurations as report_configurations
@@ -95,6 +116,9 @@ from .fitting import soft_transition_weights as soft_transition_weights
 from .fitting import top_transitions as top_transitions
 from .fitting import transition_cost as transition_cost
 from .fitting import uniform_weights as uniform_weights
+
+# JAX's persistent compilation cache in a user folder, unless JAXMOTION_NO_CACHE is set (see _cache.py).
+_cache.enable_at_import()
 
 # The distribution jax-diffphys's version; tests/test_foundation.py checks it against pyproject.toml.
 __version__ = "0.1.0"

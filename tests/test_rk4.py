@@ -46,6 +46,19 @@ def test_time_dependent_pytree_state():
     np.testing.assert_allclose(out["z"], np.exp(-(np.asarray(ts)[:, None] ** 2)) * [1.0, 3.0], rtol=1e-8)
 
 
+@pytest.mark.parametrize("steps", [1, 3])
+def test_inputs_at_the_stage_times_match_the_closed_form(steps):
+    # y' = cos(t) y with cos(t) given as `inputs` at the stage times: y = y0 exp(sin t).
+    ts = jnp.array([0.0, 0.1, 0.35, 0.5, 0.9, 1.2])
+    h = jnp.diff(ts)[:, None] / (2 * steps)
+    stage_times = ts[:-1, None] + h * jnp.arange(2 * steps + 1)[None, :]
+    out = rk4(lambda t, y, args: args[1] * y, 2.0, ts, steps=steps, inputs=jnp.cos(stage_times))
+    np.testing.assert_allclose(out, 2.0 * np.exp(np.sin(np.asarray(ts))), rtol=1e-4 / steps**4)
+    # ... and agree with the same field evaluated at t to rounding.
+    direct = rk4(lambda t, y, args: jnp.cos(t) * y, 2.0, ts, steps=steps)
+    np.testing.assert_allclose(out, direct, rtol=1e-14)
+
+
 @pytest.mark.parametrize("checkpoint", [False, True])
 def test_gradients_match_finite_differences(checkpoint):
     ts = jnp.linspace(0.0, 1.0, 5)
