@@ -37,13 +37,15 @@ start (radians). Covariances are reported in the physical parameters, rotations 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from ._calibration import _levenberg_marquardt as _written_out_lm
 from ._conic_fit import FitResult
 from ._mirrors import Conic
-from ._misc import CentredFrame, safe_norm, unit
+from ._misc import CentredFrame, is_concrete, safe_norm, tiny, unit
 from ._rig import Pose, Rig, rotation_matrix
 
 _LEVENBERG_MARQUARDT = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
@@ -298,6 +300,22 @@ def _ray_residuals(v, args):
     return (w[:, None] * (offset - jnp.sum(offset * d, 1, keepdims=True) * d) / length).reshape(-1)
 
 
+def _least_squares(residuals, solver, y0, args, max_steps):
+    """`residuals(y, *args)` minimised from `y0` (a vector): optimistix's Levenberg–Marquardt (default max
+    norm) runs as `calibrate_conic`'s written-out loop (one `jacfwd` per step; optimistix's own linearises
+    and materialises the Jacobian again in its linear solves, and compiles several times slower), other
+    solvers through `optx.least_squares`. Returns the solution and the steps taken."""
+    if type(solver) is optx.LevenbergMarquardt and solver.norm is optx.max_norm:
+        value, _, steps = _written_out_lm(
+            residuals, y0, args, rtol=solver.rtol, atol=solver.atol, max_steps=max_steps
+        )
+        return value, steps
+    solution = optx.least_squares(
+        lambda y, a: residuals(y, *a), solver, y0, args, max_steps=max_steps, throw=False
+    )
+    return solution.value, solution.stats["num_steps"]
+
+
 def initial_poses(
     rig: Rig,
     pattern: Float[ArrayLike, "n 3"],
@@ -332,9 +350,8 @@ def initial_poses(
 
     def refine(x, d, w, rotation, translation):
         args = (pattern, x, d, w, rotation, translation, length)
-        sol = optx.least_squares(_ray_residuals, solver, jnp.zeros(6), args, max_steps=max_steps, throw=False)
-        ok = jnp.all(jnp.isfinite(sol.value))
-        v = jnp.where(ok, sol.value, 0.0)
+        value, _ = _least_squares(lambda v, *a: _ray_residuals(v, a), solver, jnp.zeros(6), args, max_steps)
+        v = jnp.where(jnp.all(jnp.isfinite(value)), value, 0.0)
         return rotation_matrix(v[:3]) @ rotation, translation + length * v[3:]
 
     rotations, translations = jax.vmap(refine)(x, d, w, rotations, translations)
@@ -354,7 +371,8 @@ def _check_inputs(pattern, image_points, visible, name):
     visible = jnp.asarray(visible, dtype=bool)
     if visible.shape != image_points.shape[:2]:
         raise ValueError(f"{name}: `visible` must have shape {image_points.shape[:2]}, got {visible.shape}")
-    if not isinstance(pattern, jax.core.Tracer) and float(jnp.max(jnp.abs(pattern[:, 2]))) != 0.0:
+    # (numpy on the concrete value: a jnp operation inside a trace gives a tracer even of a constant)
+    if is_concrete(pattern) and np.any(np.asarray(pattern)[:, 2] != 0.0):
         raise ValueError(
             f"{name}: `pattern` must be planar, its third coordinate zero (a pattern's own frame)"
         )
@@ -373,6 +391,135 @@ def _ray_space_residuals(y, args):
     perpendicular = offset - jnp.sum(offset * d, -1, keepdims=True) * d
     keep = (used & hit)[..., None]
     return jnp.where(keep, perpendicular / problem.scaling.length, 0.0).reshape(-1)
+
+
+def _normal_equations(lin: _Linearised):
+    """The blocks of JᵀJ and Jᵀr: the rig block U (p, p), the couplings W (k, p, 6), the pose blocks
+    V (k, 6, 6), and the gradients (p,) and (k, 6)."""
+    k, n, _, p = lin.rig_jacobian.shape
+    jg = lin.rig_jacobian.reshape(k, 2 * n, p)
+    jv = lin.pose_jacobian.reshape(k, 2 * n, 6)
+    r = lin.residuals.reshape(k, 2 * n)
+    return (
+        jnp.einsum("kmp,kmq->pq", jg, jg),
+        jnp.einsum("kmp,kmj->kpj", jg, jv),
+        jnp.einsum("kmi,kmj->kij", jv, jv),
+        jnp.einsum("kmp,km->p", jg, r),
+        jnp.einsum("kmj,km->kj", jv, r),
+    )
+
+
+def _damped_step(blocks, damping):
+    """The Levenberg–Marquardt step `−(JᵀJ + λ D)⁻¹ Jᵀr` (Marquardt's diagonal D of JᵀJ) by the Schur
+    complement of the block-diagonal pose blocks: k 6 × 6 inverses and one p × p solve instead of a dense
+    (p + 6k)-square one."""
+    u_block, w, v, g_rig, g_pose = blocks
+    # a diagonal entry of zero (a view with no point used) is floored, so the damped matrix stays regular
+    floor = 1e-12 * jnp.maximum(jnp.max(jnp.diagonal(u_block)), tiny(u_block))
+    d_rig = jnp.maximum(jnp.diagonal(u_block), floor)
+    d_pose = jnp.maximum(jnp.diagonal(v, axis1=1, axis2=2), floor)
+    v_damped = v + jax.vmap(jnp.diag)(damping * d_pose + floor)
+    v_inverse = jnp.linalg.inv(v_damped)
+    schur = u_block + jnp.diag(damping * d_rig + floor) - jnp.einsum("kpi,kij,kqj->pq", w, v_inverse, w)
+    rhs = g_rig - jnp.einsum("kpi,kij,kj->p", w, v_inverse, g_pose)
+    du = -jnp.linalg.solve(schur, rhs)
+    dpose = -jnp.einsum("kij,kj->ki", v_inverse, g_pose + jnp.einsum("kpj,p->kj", w, du))
+    return du, dpose
+
+
+def _levenberg_marquardt(problem: _Problem, y0, observed, used, *, rtol, atol, max_steps):
+    """Levenberg–Marquardt on the reprojection residuals, written out with the block structure: each step
+    linearises once (`_linearise`: one forward-mode pass of one projection of every point) and solves the
+    damped normal equations by the Schur complement of the pose blocks (`_damped_step`). The loop body holds
+    the only projection of the solve: a step evaluates the trial point, accepts it (and its linearisation)
+    if it lowers the cost without losing a point, and proposes the next trial from the accepted one, so the
+    projection is compiled once. Termination is optimistix's Cauchy test on the step and on the cost
+    (`atol + rtol |·|`, max norm), as in `calibrate_conic`. The solution carries implicit derivatives with
+    respect to the observed pixels through the optimality condition `Jᵀr = 0` (`lax.custom_root`), as
+    optimistix's `ImplicitAdjoint` gives them.
+
+    Returns the rig unknowns, the pose unknowns, the accepted linearisation at the solution, an
+    `optx.RESULTS` and the steps taken."""
+    k = used.shape[0]
+    p = y0[0].shape[0]
+    flatten = lambda u, pose_u: jnp.concatenate([u, pose_u.reshape(-1)])
+    split = lambda y: (y[:p], y[p:].reshape(k, 6))
+
+    def solve(observed):
+        observed = jax.lax.stop_gradient(observed)
+        lin0 = jax.eval_shape(_linearise, problem, *y0, observed, used)
+        zeros = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), lin0)
+        blocks0 = jax.tree.map(
+            lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(_normal_equations, zeros)
+        )
+
+        def step(state):
+            trial, accepted, lin_accepted, blocks, cost_accepted, delta, damping, count, _ = state
+            lin = _linearise(problem, *split(trial), observed, used)
+            cost = 0.5 * jnp.sum(lin.residuals**2)
+            keeps_points = jnp.all(lin.used | ~lin_accepted.used)
+            better = jnp.isfinite(cost) & (cost <= cost_accepted) & keeps_points
+            small_step = jnp.max(jnp.abs(delta) / (atol + rtol * jnp.abs(trial))) < 1
+            small_change = jnp.abs(cost_accepted - cost) < atol + rtol * cost
+            converged = better & small_step & small_change
+            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(better, a, b), new, old)
+            accepted = keep(trial, accepted)
+            lin_accepted = keep(lin, lin_accepted)
+            blocks = keep(_normal_equations(lin), blocks)
+            first = count == 0
+            damping = jnp.where(
+                first, damping, jnp.where(better, jnp.maximum(damping / 3, 1e-12), damping * 4)
+            )
+            cost_accepted = jnp.where(better, cost, cost_accepted)
+            du, dpose = _damped_step(blocks, damping)
+            delta = flatten(du, dpose)
+            return (
+                accepted + delta,
+                accepted,
+                lin_accepted,
+                blocks,
+                cost_accepted,
+                delta,
+                damping,
+                count + 1,
+                converged,
+            )
+
+        def keep_going(state):
+            return ~state[8] & (state[7] < max_steps + 1)
+
+        y = flatten(*jax.lax.stop_gradient(y0))
+        init = (
+            y,
+            y,
+            zeros,
+            blocks0,
+            jnp.asarray(jnp.inf, y.dtype),
+            jnp.full_like(y, jnp.inf),
+            jnp.asarray(1e-3, y.dtype),
+            jnp.asarray(0),
+            jnp.asarray(False),
+        )
+        _, accepted, lin, _, _, _, _, count, converged = jax.lax.while_loop(keep_going, step, init)
+        return accepted, lin, count - 1, converged
+
+    y, lin, steps, converged = solve(observed)
+
+    def optimality(y):
+        # Jᵀr from the blocked linearisation (traced once more, where a jax.grad through `_residuals` would
+        # trace its derivative rule, linearise and transpose it: seconds of tracing for nothing, as the rule
+        # is only needed when the solution is differentiated)
+        lin = _linearise(problem, *split(y), observed, used)
+        _, _, _, g_rig, g_pose = _normal_equations(lin)
+        return flatten(g_rig, g_pose)
+
+    def tangent_solve(linear, b):
+        return jnp.linalg.solve(jax.jacfwd(linear)(b), b)
+
+    y = jax.lax.custom_root(optimality, jax.lax.stop_gradient(y), lambda _, x: x, tangent_solve)
+    result = optx.RESULTS.where(converged, optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached)
+    u, pose_u = split(y)
+    return u, pose_u, lin, result, steps
 
 
 class RigCalibration(eqx.Module):
@@ -514,24 +661,35 @@ def calibrate_rig(
     y0 = (scaling.from_physical(_physical(start, names)), jnp.zeros((k, 6)))
     # First the rig and poses that best explain the rays (cheap): from the nominal rig a tilt of a degree or
     # two turns the reflected rays by tens of degrees, and so the central start's poses.
-    rays = optx.least_squares(
-        _ray_space_residuals, solver, y0, args=(problem, image_points, used), max_steps=max_steps, throw=False
-    )
-    rays_ok = jnp.all(jnp.isfinite(rays.value[0])) & jnp.all(jnp.isfinite(rays.value[1]))
-    y0 = jax.tree.map(lambda a, b: jnp.where(rays_ok, a, b), rays.value, y0)
-    solution = optx.least_squares(
-        lambda y, args: _residuals(y[0], y[1], args[0], args[1], args[2]),
+    flat0 = jnp.concatenate([y0[0], y0[1].reshape(-1)])
+    split = lambda y: (y[:p], y[p:].reshape(k, 6))
+    rays, ray_steps = _least_squares(
+        lambda y, *args: _ray_space_residuals(split(y), args),
         solver,
-        y0,
-        args=(image_points, used, problem),
-        max_steps=max_steps,
-        throw=False,
+        flat0,
+        jax.lax.stop_gradient((problem, image_points, used)),
+        max_steps,
     )
-    u, pose_u = solution.value
+    y0 = split(jnp.where(jnp.all(jnp.isfinite(rays)), rays, flat0))
+    if type(solver) is optx.LevenbergMarquardt and solver.norm is optx.max_norm:
+        u, pose_u, lin, solver_result, reprojection_steps = _levenberg_marquardt(
+            problem, y0, image_points, used, rtol=solver.rtol, atol=solver.atol, max_steps=max_steps
+        )
+    else:
+        solution = optx.least_squares(
+            lambda y, args: _residuals(y[0], y[1], args[0], args[1], args[2]),
+            solver,
+            y0,
+            args=(image_points, used, problem),
+            max_steps=max_steps,
+            throw=False,
+        )
+        u, pose_u = solution.value
+        solver_result, reprojection_steps = solution.result, solution.stats["num_steps"]
+        lin = _linearise(*jax.lax.stop_gradient((problem, u, pose_u, image_points)), used)
     theta = scaling.to_physical(u)
     rig = _rebuild(theta, start, names)
     estimated_poses = _poses(problem, pose_u)
-    lin = _linearise(*jax.lax.stop_gradient((problem, u, pose_u, image_points)), used)
     used_at_estimate = lin.used
     m = jnp.sum(used_at_estimate)
     dof = jnp.maximum(2 * m - p - 6 * k, 1)
@@ -548,7 +706,7 @@ def calibrate_rig(
         relative_sd = sd[:3] / jnp.where(abc > 0, abc, 1.0)
     else:
         relative_sd = jnp.zeros(0)
-    result = FitResult.promote(solution.result)
+    result = FitResult.promote(solver_result)
     result = FitResult.where(condition <= max_condition, result, FitResult.rank_deficient)
     seen = jnp.all(used_at_estimate == used)
     result = FitResult.where(seen | (result != FitResult.successful), result, FitResult.not_visible)
@@ -571,7 +729,7 @@ def calibrate_rig(
         used_at_estimate,
         condition,
         result,
-        rays.stats["num_steps"] + solution.stats["num_steps"],
+        ray_steps + reprojection_steps,
     )
     if throw:
         calibration = result.error_if(calibration, result != FitResult.successful)
