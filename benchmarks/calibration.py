@@ -73,7 +73,7 @@ def rig_benchmark(quick: bool) -> None:
     start, used = jm.initial_poses(nominal, pattern, observed, visible)
 
     run = lambda: jm.calibrate_rig(nominal, pattern, observed, visible, poses=start, throw=False)
-    t_jax = best_time(run, repeats=3)
+    first, t_jax, worst = timed(run, repeats=5)
     calibration = run()
 
     # scipy: x = (A, B, C, t1, t2, c1, c2, f, then per view a rotation vector about the start and a translation)
@@ -112,11 +112,14 @@ def rig_benchmark(quick: bool) -> None:
         sparsity[2 * n * k : 2 * n * (k + 1), 8 + 6 * k : 14 + 6 * k] = 1
     fun = lambda x: np.asarray(residuals_jax(jnp.asarray(x)))
     fun(x0)  # compile
-    begin = time.perf_counter()
-    fit = least_squares(
-        fun, x0, jac_sparsity=sparsity, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, method="trf"
-    )
-    t_scipy = time.perf_counter() - begin
+    scipy_times = []
+    for _ in range(2):
+        begin = time.perf_counter()
+        fit = least_squares(
+            fun, x0, jac_sparsity=sparsity, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, method="trf"
+        )
+        scipy_times.append(time.perf_counter() - begin)
+    t_scipy = min(scipy_times)
 
     truth_theta = np.array(
         [float(v) for v in (truth.mirror.A, truth.mirror.B, truth.mirror.C, *truth.tilt, *truth.centre[:2])]
@@ -136,6 +139,11 @@ def rig_benchmark(quick: bool) -> None:
         f"scipy least_squares (jac_sparsity): status {fit.status}, {fit.nfev} evaluations, {fit.njev} Jacobians, "
         f"rms {rms_scipy:.4f} px, max |Δθ| / sd vs jaxmirror "
         f"{np.max(np.abs(fit.x[:8] - theta) / np.asarray(calibration.sd)):.1e}"
+    )
+    print(
+        f"calibrate_rig: first call {first:.1f} s (compilation included), then {t_jax:.3f}-{worst:.3f} s over "
+        f"5 runs; scipy {min(scipy_times):.2f}-{max(scipy_times):.2f} s over 2 runs; speed-up "
+        f"{min(scipy_times) / worst:.1f}-{max(scipy_times) / t_jax:.1f}x"
     )
     reference = "scipy least_squares, jac_sparsity, jitted Rig.project"
     print_table([(reference, t_scipy), ("jaxmirror.calibrate_rig (jit)", t_jax)], reference=reference)

@@ -45,7 +45,9 @@ RIGS = (
 FIT = ("conic", "tilt", "offset", "focal_length")
 NO_TILT = ("conic", "offset", "focal_length")
 FULL = {"rigs": RIGS, "views": (3, 10, 20), "noise": (0.1, 0.5, 2.0), "trials": 30}
-DEFAULT = {"rigs": RIGS[:2], "views": (10,), "noise": (0.5,), "trials": 6}
+# the check: 30 trials at 0.5 px on the five rigs (four tilted), 10 views
+CRB = {"rigs": RIGS, "views": (10,), "noise": (0.5,), "trials": 30}
+DEFAULT = {"rigs": RIGS[:1], "views": (6,), "noise": (0.5,), "trials": 8}
 QUICK = {"rigs": RIGS[:1], "views": (6,), "noise": (0.5,), "trials": 3}
 GOAL_SIGMA = 0.5
 
@@ -150,8 +152,11 @@ def _names(fit):
 def main(argv=None):
     p = parser(NAME, __doc__)
     p.add_argument("--trials", type=int, default=None, help="trials per cell")
+    p.add_argument(
+        "--crb", action="store_true", help="the bound check only: five rigs, 10 views, 0.5 px, 30 trials"
+    )
     args = parse(p, argv)
-    size = QUICK if args.quick else FULL if args.full else DEFAULT
+    size = QUICK if args.quick else FULL if args.full else CRB if args.crb else DEFAULT
     trials = args.trials or size["trials"]
     started = time.perf_counter()
     calibrate, calibrate_no_tilt = _calibrate(FIT), _calibrate(NO_TILT)
@@ -236,13 +241,16 @@ def _write_summary(out, rows, goal, names, trials, seconds):
     ratios = np.array([[r[f"{n}_ratio"] for n in names] for r in goal])
     sections = [
         f"`calibrate_rig` from the nominal rig and no pose, {trials} trials per cell, {seconds:.0f} s in all "
-        "(`--full`: five rigs, 3/10/20 views, 0.1/0.5/2 px, 30 trials).",
+        "(`--crb`: the five rigs, four tilted, at 10 views, 0.5 px, 30 trials; `--full`: five rigs, 3/10/20 "
+        "views, 0.1/0.5/2 px, 30 trials).",
         "![spread against the bound](rig_calibration_crb.png)",
         f"### Spread over the trials / Cramér–Rao bound at {GOAL_SIGMA} px\n\n" + markdown_table(table),
         f"Ratios at {GOAL_SIGMA} px range {ratios.min():.2f}–{ratios.max():.2f} "
         f"({np.mean(np.abs(ratios - 1) <= 0.1) * 100:.0f} % within 10 % of the bound). With {trials} trials a "
-        f"ratio's own 95 % half-width is about ±{1.96 / np.sqrt(2 * (trials - 1)):.2f}, so the target (within "
-        "10 % on ≥ 5 rigs) needs `--full` (30 trials: ±0.26 still; 10 % needs ~200).",
+        f"ratio's own 95 % half-width is about ±{1.96 / np.sqrt(2 * (trials - 1)):.2f} (a sample standard "
+        "deviation's relative standard error is 1/√(2(N − 1))): the issue's target, within 10 % of the bound "
+        "over 30 trials, is below what 30 trials can resolve (±0.26); resolving ±0.10 needs about 200. The "
+        "ratios are the measured ones, their spread about 1 that of the sampling.",
         "### The bound's standard deviations (physical units: m, rad)\n\n" + markdown_table(sd),
         "### The cost of ignoring the tilt\n\n"
         + (markdown_table(tilt) if tilt else "(no tilted rig at the goal noise in this run)")

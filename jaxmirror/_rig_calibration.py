@@ -536,7 +536,12 @@ class RigCalibration(eqx.Module):
     - `covariance`: σ̂² times the rig parameters' block of (JᵀJ)⁻¹ (the Schur complement of the poses),
       σ̂² = ‖r‖² / (2 m − p − 6 k) over the m points used, shape `(p, p)`.
     - `sd`: the parameters' standard deviations, shape `(p,)`.
-    - `relative_sd`: of A, B, C relative to their estimates, shape `(3,)` (`(0,)` without the conic).
+    - `relative_sd`: each parameter's `sd` relative to its scale, shape `(p,)`: the larger of the
+      estimate's magnitude and the parameter's unit, so that a parameter whose value is zero has a finite
+      scale. The units: for A, B, C the values at which A x3², B x3, C reach ρ² (ρ², h²: the mean square
+      radius and height of the mirror points traced through the start), ℓ (their RMS radius about the
+      centre) for the offset and height, the start's focal length, f / pitch pixels for the principal
+      point, 1 rad for the tilt, 1 for the distortion coefficients.
     - `pose_sd`: each view's pose standard deviations, `(k, 6)`: the rotation vector's three (rad), the
       translation's three (m).
     - `residuals`: predicted minus observed pixels, `(k, n, 2)`, zero where a point is not used.
@@ -544,8 +549,8 @@ class RigCalibration(eqx.Module):
     - `used`: `(k, n)`, the points observed, traced back at the start and seen at the estimate.
     - `condition_number`: of J in the solver's scaled unknowns.
     - `result`: a `FitResult`: the solver's, `rank_deficient` where J has no full rank, `not_visible` where
-      an observed point is not seen at the estimate, `poorly_determined` where a `relative_sd` exceeds
-      `max_relative_sd`.
+      an observed point is not seen at the estimate, `poorly_determined` where any parameter's `relative_sd`
+      exceeds `max_relative_sd` (the data do not determine it).
     - `num_steps`: the solver's steps, both stages (ray space, then reprojection) together.
     """
 
@@ -555,7 +560,7 @@ class RigCalibration(eqx.Module):
     names: tuple[str, ...] = eqx.field(static=True)
     covariance: Float[Array, "p p"]
     sd: Float[Array, " p"]
-    relative_sd: Float[Array, " a"]
+    relative_sd: Float[Array, " p"]
     pose_sd: Float[Array, "k 6"]
     residuals: Float[Array, "k n 2"]
     rms_residual: Float[Array, ""]
@@ -590,6 +595,23 @@ def _blocked_inverse(lin: _Linearised):
     return schur_inverse, jnp.diagonal(pose_inverse, axis1=1, axis2=2), condition
 
 
+def _sd_scales(
+    theta: Float[Array, " p"], scaling: _Scaling, points: Float[Array, "m 3"]
+) -> Float[Array, " p"]:
+    """The scale each parameter's standard deviation is relative to (`RigCalibration.relative_sd`): the
+    larger of its magnitude and its unit. The conic's units are the values at which its terms A x3², B x3 and
+    C reach ρ², the mirror points' mean square radius (x1² + x2² = A x3² + B x3 + C), at their RMS height: a
+    zero A (a paraboloid) is then measured against what it would change."""
+    radius2 = jnp.mean(points[:, 0] ** 2 + points[:, 1] ** 2)
+    height = jnp.sqrt(jnp.mean(points[:, 2] ** 2))
+    conic_units = {"A": radius2 / height**2, "B": radius2 / height, "C": radius2}
+    units = jnp.stack(
+        [conic_units[n] if n in conic_units else scaling.units[i] for i, n in enumerate(scaling.names)]
+    )
+    scale = jnp.maximum(jnp.abs(theta), units)
+    return jnp.where(scale > 0, scale, 1.0)
+
+
 @eqx.filter_jit
 def calibrate_rig(
     init: Rig,
@@ -602,7 +624,7 @@ def calibrate_rig(
     solver: optx.AbstractLeastSquaresSolver = _LEVENBERG_MARQUARDT,
     max_steps: int = 256,
     max_condition: float = 1e12,
-    max_relative_sd: float = 0.5,
+    max_relative_sd: float | Float[ArrayLike, ""] = 0.5,
     grid: int = 16,
     throw: bool = True,
 ) -> RigCalibration:
@@ -628,7 +650,8 @@ def calibrate_rig(
       `rtol = atol = 1e-10`, over the dimensionless unknowns).
     - `max_steps`: the step limit of each stage.
     - `max_condition`: a condition number of J above this gives `FitResult.rank_deficient`.
-    - `max_relative_sd`: a standard deviation of A, B or C relative to the estimate above this gives
+    - `max_relative_sd`: a `relative_sd` of any parameter fitted above this (a float, or a scalar array to
+      vary it without recompiling) gives
       `FitResult.poorly_determined`.
     - `grid`: `forward_project`'s initial-guess grid.
     - `throw`: raise (as optimistix does) when `result` is not `FitResult.successful`; `False` returns the
@@ -701,11 +724,7 @@ def calibrate_rig(
     sd = jnp.sqrt(jnp.diagonal(covariance))
     length = scaling.length
     pose_sd = jnp.sqrt(pose_variance) * jnp.array([1.0, 1.0, 1.0, length, length, length])[None, :]
-    if names[:3] == ("A", "B", "C"):
-        abc = jnp.abs(jax.lax.stop_gradient(theta[:3]))
-        relative_sd = sd[:3] / jnp.where(abc > 0, abc, 1.0)
-    else:
-        relative_sd = jnp.zeros(0)
+    relative_sd = sd / _sd_scales(jax.lax.stop_gradient(theta), scaling, jax.lax.stop_gradient(points))
     result = FitResult.promote(solver_result)
     result = FitResult.where(condition <= max_condition, result, FitResult.rank_deficient)
     seen = jnp.all(used_at_estimate == used)

@@ -124,6 +124,7 @@ def test_rig_gradients_against_finite_differences():
 # --- calibrate_rig ----------------------------------------------------------------------------------------
 
 _VIEWS = 6
+_WITH_DISTORTION = ("conic", "tilt", "offset", "focal_length", "distortion")
 
 
 def _observe(rig, poses, pattern):
@@ -212,27 +213,133 @@ def test_calibrate_rig_with_distortion():
         pattern,
         pixels,
         visible,
-        fit=("conic", "tilt", "offset", "focal_length", "distortion"),
+        fit=_WITH_DISTORTION,
+        max_relative_sd=jnp.asarray(0.5),  # an array, as below: one compilation for both tests
         throw=False,
     )
     assert fit.result == jm.FitResult.successful, fit.result
     np.testing.assert_allclose(fit.parameters, _truth(truth, fit.names), rtol=1e-8, atol=1e-11)
 
 
-def test_calibrate_rig_noisy_statistics():
-    """At 0.5 px noise the estimate lies within a few standard deviations of the truth, its covariance's
-    standard deviations agree with the Cramér–Rao bound at the truth."""
+def test_calibrate_rig_poorly_determined_covers_every_parameter():
+    """`relative_sd` is every parameter's standard deviation over its scale (the estimate's magnitude, or
+    the parameter's unit where that is larger: 1 rad, ℓ, f, 1), and a parameter other than A, B, C whose
+    relative standard deviation exceeds `max_relative_sd` makes the fit `poorly_determined`, not
+    `successful` (the distortion's k2 here, at 0.5 px, worse determined than the conic)."""
+    truth = rigs.tilted_rig(
+        "hyperboloid", tilt=(0.01, 0.03), offset=(0.004, -0.003), distortion=(-0.06, 0.015)
+    )
+    pattern = rigs.checkerboard()
+    poses = rigs.random_views(jax.random.key(3), _VIEWS)
+    pixels, visible = _observe(truth, poses, pattern)
+    noisy = pixels + 0.5 * jax.random.normal(jax.random.key(4), pixels.shape)
+    fit_at = lambda threshold: jm.calibrate_rig(
+        rigs.tilted_rig("hyperboloid"),
+        pattern,
+        noisy,
+        visible,
+        fit=_WITH_DISTORTION,
+        max_relative_sd=jnp.asarray(threshold),
+        throw=False,
+    )
+    fit = fit_at(1e3)
+    assert fit.result == jm.FitResult.successful, fit.result
+    theta = np.asarray(fit.parameters)
+    f0 = float(rigs.tilted_rig("hyperboloid").focal_length)
+    units = {"t1": 1.0, "t2": 1.0, "f": f0, "k1": 1.0, "k2": 1.0}
+    for i, name in enumerate(fit.names):
+        if name in units:
+            scale = max(abs(theta[i]), units[name])
+            np.testing.assert_allclose(fit.relative_sd[i], fit.sd[i] / scale, rtol=1e-12, err_msg=name)
+    relative = np.asarray(fit.relative_sd)
+    conic_worst, worst = relative[:3].max(), relative.max()
+    assert fit.names[int(relative.argmax())] not in ("A", "B", "C")
+    assert worst > 1.5 * conic_worst
+    # between the conic's worst and the worst: poorly determined, though A, B, C pass
+    between = fit_at(float(np.sqrt(conic_worst * worst)))
+    assert between.result == jm.FitResult.poorly_determined, between.result
+    np.testing.assert_allclose(between.parameters, fit.parameters, rtol=1e-12)
+
+
+def _pose_jacobian_by_differences(truth, poses, pattern, names, step=1e-7):
+    """The pixels' Jacobian in the rig parameters `names` and every view's pose (rotation vector about the
+    truth, translation), by central differences of `Rig.project`: the brute-force Fisher information."""
+    theta = _truth(truth, names)
+    k = poses.translation.shape[0]
+
+    def pixels(theta, pose_delta):
+        values = dict(zip(names, theta, strict=True))
+        rig = eqx.tree_at(
+            lambda r: (r.mirror, r.tilt, r.centre, r.focal_length),
+            truth,
+            (
+                jm.Conic(values["A"], values["B"], values["C"], opening=truth.mirror.opening),
+                jnp.stack([values["t1"], values["t2"]]),
+                jnp.stack([values["c1"], values["c2"], truth.centre[2]]),
+                values["f"],
+            ),
+        )
+        rotations = jax.vmap(lambda d, r: jm.rotation_matrix(d[:3]) @ r)(pose_delta, poses.rotation)
+        moved = jm.Pose(rotations, poses.translation + pose_delta[:, 3:])
+        return _observe(rig, moved, pattern)[0].reshape(-1)
+
+    zero = jnp.zeros((k, 6))
+    scales = jnp.maximum(jnp.abs(theta), 1e-3)
+    columns = []
+    for i in range(theta.shape[0]):
+        e = jnp.zeros_like(theta).at[i].set(step * scales[i])
+        columns.append((pixels(theta + e, zero) - pixels(theta - e, zero)) / (2 * e[i]))
+    for j in range(6 * k):
+        e = zero.reshape(-1).at[j].set(step).reshape(k, 6)
+        columns.append((pixels(theta, e) - pixels(theta, -e)) / (2 * step))
+    return jnp.stack(columns, axis=1)
+
+
+def test_rig_cramer_rao_bound_against_finite_difference_fisher_information():
+    """The bound (blocked: the rig's Schur complement over the poses) against the inverse of a brute-force
+    Fisher information JᵀJ / σ², its Jacobian by central differences of the projection in every rig and pose
+    parameter, inverted densely."""
+    truth = rigs.tilted_rig("hyperboloid", tilt=(-0.04, 0.01), offset=(0.005, 0.004))
+    pattern = rigs.checkerboard()
+    poses = rigs.random_views(jax.random.key(1), _VIEWS)
+    _, visible = _observe(truth, poses, pattern)
+    assert bool(jnp.all(visible))
+    sigma = 0.5
+    bound, pose_variance = jm.rig_cramer_rao_bound(truth, pattern, poses, sigma, visible)
+    names = ("A", "B", "C", "t1", "t2", "c1", "c2", "f")
+    jacobian = _pose_jacobian_by_differences(truth, poses, pattern, names)
+    inverse = np.linalg.inv(np.asarray(jacobian.T @ jacobian)) * sigma**2
+    p = len(names)
+    np.testing.assert_allclose(bound, inverse[:p, :p], rtol=1e-4, atol=0)
+    np.testing.assert_allclose(pose_variance, np.diagonal(inverse)[p:].reshape(_VIEWS, 6), rtol=1e-4)
+
+
+_TRIALS = 20
+
+
+def test_calibrate_rig_spread_against_the_bound():
+    """At 0.5 px, over 20 noise draws: the spread of every parameter within the sampling error of the
+    Cramér–Rao bound's standard deviation, and each fit's own covariance close to the bound. A sample
+    standard deviation of N draws has a relative standard error of 1/√(2(N − 1)); with 8 parameters tested at
+    once the tolerance is Bonferroni's 2.73 of them (5 % family-wise), 0.44 for N = 20. (The experiment,
+    `python -m experiments.rig_calibration --crb`, measures 30 trials on five rigs.)"""
     truth = rigs.tilted_rig("hyperboloid", tilt=(-0.04, 0.01), offset=(0.005, 0.004))
     pattern = rigs.checkerboard()
     poses = rigs.random_views(jax.random.key(1), _VIEWS)
     pixels, visible = _observe(truth, poses, pattern)
-    noisy = pixels + 0.5 * jax.random.normal(jax.random.key(7), pixels.shape)
-    fit = jm.calibrate_rig(rigs.tilted_rig("hyperboloid"), pattern, noisy, visible, throw=False)
-    assert fit.result == jm.FitResult.successful, fit.result
-    assert 0.35 < float(fit.rms_residual) < 0.6
-    z = (fit.parameters - _truth(truth, fit.names)) / fit.sd
-    assert float(jnp.max(jnp.abs(z))) < 4.5, z
-    bound, pose_variance = jm.rig_cramer_rao_bound(truth, pattern, poses, 0.5, visible)
-    np.testing.assert_allclose(fit.sd, jnp.sqrt(jnp.diagonal(bound)), rtol=0.2)
-    # the poses' sd at the estimate and at the truth: one of 36 differed by 23 % in the run that set this
-    np.testing.assert_allclose(fit.pose_sd, jnp.sqrt(pose_variance), rtol=0.3)
+    nominal = rigs.tilted_rig("hyperboloid")
+    estimates, sds = [], []
+    for key in jax.random.split(jax.random.key(7), _TRIALS):
+        noisy = pixels + 0.5 * jax.random.normal(key, pixels.shape)
+        fit = jm.calibrate_rig(nominal, pattern, noisy, visible, throw=False)
+        assert fit.result == jm.FitResult.successful, fit.result
+        assert 0.4 < float(fit.rms_residual) < 0.6
+        estimates.append(fit.parameters)
+        sds.append(fit.sd)
+    bound, _ = jm.rig_cramer_rao_bound(truth, pattern, poses, 0.5, visible)
+    crb = np.sqrt(np.diagonal(bound))
+    spread = np.std(np.asarray(estimates), axis=0, ddof=1)
+    tolerance = 2.73 / np.sqrt(2 * (_TRIALS - 1))
+    np.testing.assert_allclose(spread / crb, 1.0, atol=tolerance, err_msg=str(fit.names))
+    # the covariance at each estimate, from its own residuals, estimates the same standard deviations
+    np.testing.assert_allclose(np.mean(np.asarray(sds), axis=0), crb, rtol=0.1)
