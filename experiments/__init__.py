@@ -8,5 +8,9 @@ EXPERIMENTS: tuple[str, ...] = (
     "weight_fitting",
     "recovery_paper",
     "conic_noise",
-    "rig_calibration",
 )
+
+# Studies that run alone only (`python -m experiments.NAME`, with the same flags and summary.md), not in the
+# main job: rig_calibration's default run compiles two calibrations and a bound of forward_project's
+# linearisation, over a minute on 2 cores before its first trial, beyond the main job's 5-minute budget.
+STANDALONE: tuple[str, ...] = ("rig_calibration",)

@@ -624,7 +624,7 @@ def calibrate_rig(
     solver: optx.AbstractLeastSquaresSolver = _LEVENBERG_MARQUARDT,
     max_steps: int = 256,
     max_condition: float = 1e12,
-    max_relative_sd: float | Float[ArrayLike, ""] = 0.5,
+    max_relative_sd: float | Float[ArrayLike, "..."] = 0.5,
     grid: int = 16,
     throw: bool = True,
 ) -> RigCalibration:
@@ -650,9 +650,9 @@ def calibrate_rig(
       `rtol = atol = 1e-10`, over the dimensionless unknowns).
     - `max_steps`: the step limit of each stage.
     - `max_condition`: a condition number of J above this gives `FitResult.rank_deficient`.
-    - `max_relative_sd`: a `relative_sd` of any parameter fitted above this (a float, or a scalar array to
-      vary it without recompiling) gives
-      `FitResult.poorly_determined`.
+    - `max_relative_sd`: a `relative_sd` of any parameter fitted above this gives
+      `FitResult.poorly_determined`: a float, or an array (varied without recompiling), either scalar or
+      one threshold per parameter, shape `(p,)` in the order of `names`.
     - `grid`: `forward_project`'s initial-guess grid.
     - `throw`: raise (as optimistix does) when `result` is not `FitResult.successful`; `False` returns the
       `RigCalibration` with its `result` (under `vmap`, for example).
@@ -667,6 +667,11 @@ def calibrate_rig(
     names = _names(tuple(fit))
     k, n = visible.shape
     p = len(names)
+    if jnp.ndim(max_relative_sd) not in (0, 1) or jnp.size(max_relative_sd) not in (1, p):
+        raise ValueError(
+            f"calibrate_rig: `max_relative_sd` must be a scalar or hold one threshold per parameter {names}, "
+            f"got shape {jnp.shape(max_relative_sd)}"
+        )
     if poses is None:
         poses, used = initial_poses(jax.lax.stop_gradient(init), pattern, image_points, visible)
     else:

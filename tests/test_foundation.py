@@ -82,10 +82,11 @@ def test_mocap_dir_override_and_clear_error(tmp_path, monkeypatch):
 
 def test_every_experiment_module_is_registered():
     modules = {p.stem for p in (REPO / "experiments").glob("*.py") if not p.stem.startswith("_")}
-    assert modules == set(experiments.EXPERIMENTS)
+    assert modules == set(experiments.EXPERIMENTS) | set(experiments.STANDALONE)
+    assert not set(experiments.EXPERIMENTS) & set(experiments.STANDALONE)
 
 
-@pytest.mark.parametrize("name", experiments.EXPERIMENTS)
+@pytest.mark.parametrize("name", experiments.EXPERIMENTS + experiments.STANDALONE)
 def test_experiment_has_help(name):
     out = subprocess.run(
         [sys.executable, "-m", f"experiments.{name}", "--help"],

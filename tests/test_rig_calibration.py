@@ -214,7 +214,7 @@ def test_calibrate_rig_with_distortion():
         pixels,
         visible,
         fit=_WITH_DISTORTION,
-        max_relative_sd=jnp.asarray(0.5),  # an array, as below: one compilation for both tests
+        max_relative_sd=jnp.full(10, 0.5),  # an array, as below: one compilation for both tests
         throw=False,
     )
     assert fit.result == jm.FitResult.successful, fit.result
@@ -223,9 +223,9 @@ def test_calibrate_rig_with_distortion():
 
 def test_calibrate_rig_poorly_determined_covers_every_parameter():
     """`relative_sd` is every parameter's standard deviation over its scale (the estimate's magnitude, or
-    the parameter's unit where that is larger: 1 rad, ℓ, f, 1), and a parameter other than A, B, C whose
-    relative standard deviation exceeds `max_relative_sd` makes the fit `poorly_determined`, not
-    `successful` (the distortion's k2 here, at 0.5 px, worse determined than the conic)."""
+    the parameter's unit where that is larger: 1 rad, f, 1), and a parameter other than A, B, C whose
+    relative standard deviation exceeds its threshold makes the fit `poorly_determined`, not `successful`
+    (before, only A, B, C were checked)."""
     truth = rigs.tilted_rig(
         "hyperboloid", tilt=(0.01, 0.03), offset=(0.004, -0.003), distortion=(-0.06, 0.015)
     )
@@ -233,16 +233,16 @@ def test_calibrate_rig_poorly_determined_covers_every_parameter():
     poses = rigs.random_views(jax.random.key(3), _VIEWS)
     pixels, visible = _observe(truth, poses, pattern)
     noisy = pixels + 0.5 * jax.random.normal(jax.random.key(4), pixels.shape)
-    fit_at = lambda threshold: jm.calibrate_rig(
+    fit_at = lambda thresholds: jm.calibrate_rig(
         rigs.tilted_rig("hyperboloid"),
         pattern,
         noisy,
         visible,
         fit=_WITH_DISTORTION,
-        max_relative_sd=jnp.asarray(threshold),
+        max_relative_sd=thresholds,
         throw=False,
     )
-    fit = fit_at(1e3)
+    fit = fit_at(jnp.full(10, 0.5))
     assert fit.result == jm.FitResult.successful, fit.result
     theta = np.asarray(fit.parameters)
     f0 = float(rigs.tilted_rig("hyperboloid").focal_length)
@@ -252,13 +252,14 @@ def test_calibrate_rig_poorly_determined_covers_every_parameter():
             scale = max(abs(theta[i]), units[name])
             np.testing.assert_allclose(fit.relative_sd[i], fit.sd[i] / scale, rtol=1e-12, err_msg=name)
     relative = np.asarray(fit.relative_sd)
-    conic_worst, worst = relative[:3].max(), relative.max()
-    assert fit.names[int(relative.argmax())] not in ("A", "B", "C")
-    assert worst > 1.5 * conic_worst
-    # between the conic's worst and the worst: poorly determined, though A, B, C pass
-    between = fit_at(float(np.sqrt(conic_worst * worst)))
-    assert between.result == jm.FitResult.poorly_determined, between.result
-    np.testing.assert_allclose(between.parameters, fit.parameters, rtol=1e-12)
+    for name in ("t2", "f", "k2"):
+        # that one parameter's threshold just below its relative sd, every other far above its own
+        i = fit.names.index(name)
+        thresholds = jnp.full(10, 1e3).at[i].set(0.9 * relative[i])
+        worse = fit_at(thresholds)
+        assert worse.result == jm.FitResult.poorly_determined, (name, worse.result)
+        np.testing.assert_allclose(worse.parameters, fit.parameters, rtol=1e-12)
+        assert fit_at(thresholds.at[i].set(1.1 * relative[i])).result == jm.FitResult.successful
 
 
 def _pose_jacobian_by_differences(truth, poses, pattern, names, step=1e-7):
