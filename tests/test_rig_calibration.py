@@ -268,6 +268,7 @@ def _pose_jacobian_by_differences(truth, poses, pattern, names, step=1e-7):
     theta = _truth(truth, names)
     k = poses.translation.shape[0]
 
+    @jax.jit
     def pixels(theta, pose_delta):
         values = dict(zip(names, theta, strict=True))
         rig = eqx.tree_at(
@@ -304,11 +305,13 @@ def test_rig_cramer_rao_bound_against_finite_difference_fisher_information():
     pattern = rigs.checkerboard()
     poses = rigs.random_views(jax.random.key(1), _VIEWS)
     _, visible = _observe(truth, poses, pattern)
-    assert bool(jnp.all(visible))
+    assert int(jnp.sum(visible)) > 0.8 * visible.size
     sigma = 0.5
     bound, pose_variance = jm.rig_cramer_rao_bound(truth, pattern, poses, sigma, visible)
     names = ("A", "B", "C", "t1", "t2", "c1", "c2", "f")
-    jacobian = _pose_jacobian_by_differences(truth, poses, pattern, names)
+    # the rows of the points seen (the others take no part in the bound)
+    rows = np.repeat(np.asarray(visible).reshape(-1), 2)
+    jacobian = np.asarray(_pose_jacobian_by_differences(truth, poses, pattern, names))[rows]
     inverse = np.linalg.inv(np.asarray(jacobian.T @ jacobian)) * sigma**2
     p = len(names)
     np.testing.assert_allclose(bound, inverse[:p, :p], rtol=1e-4, atol=0)
