@@ -1,6 +1,6 @@
 """Experiment scripts: each reproduces a study and writes figures (PNG) and tables (CSV/JSON) to results/."""
 
-# Every experiment module, in the order `python -m experiments` runs them. Each defines `main(argv)`.
+# Every experiment module, in the order of the results page. Each defines `main(argv)`.
 EXPERIMENTS: tuple[str, ...] = (
     "momentum_schemes",
     "threshold_study",
@@ -14,3 +14,14 @@ EXPERIMENTS: tuple[str, ...] = (
 # main job: rig_calibration's default run compiles two calibrations and a bound of forward_project's
 # linearisation, over a minute on 2 cores before its first trial, beyond the main job's 5-minute budget.
 STANDALONE: tuple[str, ...] = ("rig_calibration",)
+
+# The order `python -m experiments` starts them in, the longest default run first (measured on 2 cores), so
+# that studies run side by side finish close together.
+LONGEST_FIRST: tuple[str, ...] = (
+    "conic_noise",
+    "recovery_paper",
+    "weight_fitting",
+    "synthesis_demo",
+    "threshold_study",
+    "momentum_schemes",
+)

@@ -84,6 +84,8 @@ def test_every_experiment_module_is_registered():
     modules = {p.stem for p in (REPO / "experiments").glob("*.py") if not p.stem.startswith("_")}
     assert modules == set(experiments.EXPERIMENTS) | set(experiments.STANDALONE)
     assert not set(experiments.EXPERIMENTS) & set(experiments.STANDALONE)
+    # the start order names each study of the main job once
+    assert sorted(experiments.LONGEST_FIRST) == sorted(experiments.EXPERIMENTS)
 
 
 @pytest.mark.parametrize("name", experiments.EXPERIMENTS + experiments.STANDALONE)
