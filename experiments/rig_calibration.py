@@ -79,13 +79,17 @@ def _observe(rig, poses, pattern):
 
 
 def _calibrate(fit):
-    """calibrate_rig vmapped over the trials' pixels (one compilation per shape and `fit`)."""
+    """calibrate_rig over the trials' pixels, one trial after another (one compilation per shape and `fit`):
+    vmapped, every trial would run in lockstep until the slowest had converged."""
 
-    def one(nominal, pattern, pixels, visible):
-        c = jm.calibrate_rig(nominal, pattern, pixels, visible, fit=fit, throw=False)
-        return c.parameters, c.rms_residual, c.result == jm.FitResult.successful, c.num_steps
+    def calibrate(nominal, pattern, pixels, visible):
+        out = []
+        for trial in pixels:
+            c = jm.calibrate_rig(nominal, pattern, trial, visible, fit=fit, throw=False)
+            out.append((c.parameters, c.rms_residual, c.result == jm.FitResult.successful, c.num_steps))
+        return tuple(np.stack([np.asarray(o[i]) for o in out]) for i in range(4))
 
-    return jax.jit(jax.vmap(one, in_axes=(None, None, 0, None)))
+    return calibrate
 
 
 def _cell(spec, views, sigma, trials, seed, calibrate, calibrate_no_tilt, ignore_tilt):
