@@ -8,6 +8,7 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 
@@ -25,7 +26,9 @@ def is_concrete(*xs) -> bool:
 
 def all_finite(*xs) -> bool:
     """Whether every concrete array among `xs` is finite (tracers pass: they are checked by value later)."""
-    return all(bool(jnp.all(jnp.isfinite(x))) for x in xs if is_concrete(x))
+    # numpy on the concrete values: inside a trace (a constant closed over by a jitted function) a jnp
+    # operation gives a tracer even of a constant, which bool() cannot read
+    return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in xs if is_concrete(x))
 
 
 def check_finite(owner: str, **fields) -> None:
