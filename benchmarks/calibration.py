@@ -77,7 +77,7 @@ def rig_benchmark(quick: bool) -> None:
     calibration = run()
 
     # scipy: x = (A, B, C, t1, t2, c1, c2, f, then per view a rotation vector about the start and a translation)
-    def rig_of(theta):
+    def rig_of(theta, nominal):
         return eqx.tree_at(
             lambda r: (r.mirror, r.tilt, r.centre, r.focal_length),
             nominal,
@@ -89,9 +89,10 @@ def rig_benchmark(quick: bool) -> None:
             ),
         )
 
+    # the nominal rig an argument, not a constant closed over (Camera's checks read concrete fields)
     @jax.jit
-    def residuals_jax(x):
-        rig = rig_of(x[:8])
+    def residuals_jax(x, nominal):
+        rig = rig_of(x[:8], nominal)
         v = x[8:].reshape(views, 6)
         rot = jax.vmap(lambda w, r: jm.rotation_matrix(w) @ r)(v[:, :3], start.rotation)
         pts = jax.vmap(lambda r, t: pattern @ r.T + t[None, :])(rot, v[:, 3:])
@@ -110,7 +111,7 @@ def rig_benchmark(quick: bool) -> None:
     sparsity[:, :8] = 1
     for k in range(views):
         sparsity[2 * n * k : 2 * n * (k + 1), 8 + 6 * k : 14 + 6 * k] = 1
-    fun = lambda x: np.asarray(residuals_jax(jnp.asarray(x)))
+    fun = lambda x: np.asarray(residuals_jax(jnp.asarray(x), nominal))
     fun(x0)  # compile
     scipy_times = []
     for _ in range(2):
