@@ -5,8 +5,18 @@ would need about 240 GB. `sparse_transitions` computes the same transitions tile
 one-window halo) the point-cloud distance, the floor alignment, both momentum distances (B's momenta rotated by
 the pair's θ, heading-invariant as the dense path), the normalised score `max_k d_k / τ_k` of the metric asked
 for, its local minima within each clip pair (the tie rule of `local_minima`), the thresholds and the allowed
-pairs (`TransitionDatabase.allowed`). The tile's transitions are appended to one buffer that the tile loop
-carries, so memory is O(tile² + transitions), and everything runs in one compiled call.
+pairs (`TransitionDatabase.allowed`). The tile loop runs on the host in chunks of tiles, one compiled call per
+chunk (fixed shapes, one compilation): each tile gives its transitions in a fixed number of slots, and each
+chunk's are copied out into host lists that grow, while the next chunk runs. So memory is O(chunk · tile² +
+transitions), and however many transitions a library has, no finished tile is computed again: only a chunk
+with a tile (or a tile row) that found more than its slots runs again, with slots sized from the exact counts,
+which the chunks after it keep.
+
+Where the time goes (the 2-core CPU, `benchmarks/scale.py`): nearly all of it in the tiles; of a tile, the
+matrix products are a fraction (the benchmark prints their floor), the rest is elementwise passes over the
+tile's arrays (box sums, both momentum distances of both views, scores, the eight-neighbour minima, the picks),
+bound by memory traffic more than by arithmetic: the pairs' rotations given to the momenta as `(a, b)/|(a, b)|`
+instead of the materialised θ measured slower, not faster, for reading two arrays instead of one.
 
 The clips are concatenated and their windows laid out as in the dense database: windows that straddle two clips
 are compared too (the kernels run over the concatenation) but belong to no clip, so they are never a
@@ -182,20 +192,23 @@ def _halo_tile(
         point_cloud=d, cos_term=cos_term, sin_term=sin_term, theta=theta, frame_a=frame_a, frame_b=frame_b
     )
     # Momenta are computed whatever the metric: the thresholds stay run-time values, so that one compilation
-    # serves every metric and configuration.
+    # serves every metric and configuration. θ is materialised with the tile (an output of its conditional):
+    # the momenta's fusions then read one array for the rotation; given as (a, b) / |(a, b)| they read two and
+    # recompute the norm in each, which measured slower on the 2-core CPU, where these passes are bound by
+    # the memory traffic of the tile's arrays rather than by the trigonometry.
     rotation = theta if heading_invariant else None
     out["linear"], out["angular"] = _momentum_rows(
         ea.linear, ea.angular, rotation, eb.linear, eb.angular, dt=dt
     )
     if symmetric and heading_invariant:
         # The transposed view (B's windows leaving, A's arriving, the inverse motion −θ), computed directly as
-        # the dense path's mirrored matrices are.
+        # the dense path's mirrored matrices are, but in the tile's layout (no transposed copy).
         out["linear_t"], out["angular_t"] = _momentum_rows(
-            eb.linear, eb.angular, -theta.T, ea.linear, ea.angular, dt=dt
+            ea.linear, ea.angular, -theta, eb.linear, eb.angular, dt=dt, rotated_rows=True
         )
     elif symmetric:
         # Raw distances are symmetric, bit for bit.
-        out["linear_t"], out["angular_t"] = out["linear"].T, out["angular"].T
+        out["linear_t"], out["angular_t"] = out["linear"], out["angular"]
     return out
 
 
@@ -209,14 +222,22 @@ def _score(d, lin, ang, tau, dt):
     return s
 
 
-def _minima(s, clip_r, clip_c, rows, cols):
+# The tie rule of `local_minima` on the transposed matrix, read in the tile's layout: neighbour (di, dj) of the
+# transpose is (dj, di) here.
+_BEFORE_T = tuple((dj, di) for di, dj in _BEFORE)
+_AFTER_T = tuple((dj, di) for di, dj in _AFTER)
+
+
+def _minima(s, clip_r, clip_c, rows, cols, transposed=False):
     """The tile centre's local minima of `s` (halo tile `(rows + 2, cols + 2)`), `local_minima`'s rule:
     strictly below the neighbours before it in row-major order, no larger than those after it; neighbours in
-    another clip pair (or straddling windows, clip −1) are not compared."""
+    another clip pair (or straddling windows, clip −1) are not compared. `transposed`: the rule of the
+    transposed matrix (row-major order there), for a transposed view held in the tile's layout."""
     centre = s[1:-1, 1:-1]
     same_r, same_c = clip_r[1:-1], clip_c[1:-1]
     keep = (same_r >= 0)[:, None] & (same_c >= 0)[None, :]
-    for offsets, compare in ((_BEFORE, jnp.less), (_AFTER, jnp.less_equal)):
+    before, after = (_BEFORE_T, _AFTER_T) if transposed else (_BEFORE, _AFTER)
+    for offsets, compare in ((before, jnp.less), (after, jnp.less_equal)):
         for di, dj in offsets:
             neighbour = s[1 + di : 1 + di + rows, 1 + dj : 1 + dj + cols]
             valid = (clip_r[1 + di : 1 + di + rows] == same_r)[:, None] & (
@@ -226,21 +247,25 @@ def _minima(s, clip_r, clip_c, rows, cols):
     return keep
 
 
-def _allowed(ea: _Extra, eb: _Extra, first_r, first_c, rows, cols, k):
-    """`TransitionDatabase.allowed` on the tile centre (concatenated-window indices from `first_r`, `first_c`)."""
+def _allowed(ea: _Extra, eb: _Extra, first_r, first_c, rows, cols, k, transposed=False):
+    """`TransitionDatabase.allowed` on the tile centre (concatenated-window indices from `first_r`, `first_c`);
+    `transposed`: of the pairs leaving at the columns' windows and arriving on the rows'."""
     i = first_r + jnp.arange(rows)
     j = first_c + jnp.arange(cols)
     cr, cc = ea.clip[1:-1], eb.clip[1:-1]
     near = (cr[:, None] == cc[None, :]) & (jnp.abs(i[:, None] - j[None, :]) <= k)
+    if transposed:
+        return eb.leaves[None, 1:-1] & ea.arrives[1:-1, None] & ~near, i, j
     return ea.leaves[1:-1, None] & eb.arrives[None, 1:-1] & ~near, i, j
 
 
-def _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile):
+def _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile, transposed):
     """The kept entries of a tile centre, padded to `per_tile`; their count, and the most in one row.
 
     Two stages of `top_k` on the entries' indices as float32 keys (exact below 2^24): each row's first
     `per_row` kept columns, then the first `per_tile` of those. A flat `top_k` over the tile costs several
     times more; `jnp.nonzero`'s cumsum 20 times more on a CPU, and XLA's CPU `top_k` of integer keys sorts.
+    The floor translation is formed for the picked entries only.
     """
     n, m = keep.shape
     row_counts = jnp.sum(keep, axis=1, dtype=jnp.int32)
@@ -249,11 +274,17 @@ def _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile)
     slot = jnp.arange(n * per_row, dtype=jnp.float32).reshape(n, per_row)
     _, flat = lax.top_k(jnp.where(jnp.isfinite(key), -slot, -jnp.inf).ravel(), per_tile)
     r, c = flat // per_row, c.ravel()[flat]
-    picked = {name: x[1:-1, 1:-1][r, c] for name, x in fields.items()}
+    picked = {name: x[1:-1, 1:-1][r, c] for name, x in fields.items() if name != "theta"}
     ct, st = cos_term[1:-1, 1:-1][r, c], sin_term[1:-1, 1:-1][r, c]
-    _, cos, sin = _rotation(ct, st)
     (local_p, origin_p), (local_q, origin_q) = at_p, at_q
     lp, lq = local_p[1:-1][r], local_q[1:-1][c]
+    picked["theta"] = -fields["theta"][1:-1, 1:-1][r, c] if transposed else fields["theta"][1:-1, 1:-1][r, c]
+    if transposed:
+        # The pair (j, i), leaving at B's window: A's window carried onto B's, the inverse motion (θ negated,
+        # as the dense path mirrors it).
+        st, lp, lq, origin_p, origin_q = -st, lq, lp, origin_q, origin_p
+        i, j, r, c = j, i, c, r
+    _, cos, sin = _rotation(ct, st)
     x0, z0 = _shift(
         cos,
         sin,
@@ -272,6 +303,7 @@ def _sparse_rows(
     eb: _Extra,
     w: _Weights,
     tau,
+    pairs,
     *,
     k,
     rows,
@@ -279,17 +311,14 @@ def _sparse_rows(
     dt,
     heading_invariant,
     symmetric,
-    capacity,
     per_tile,
     per_row,
 ):
-    """A device's row block against all of B, tile by tile, appending each tile's transitions to a buffer.
+    """A device's row block against B on a chunk of tiles `pairs` (row tile, column tile; `-1` pads the chunk).
 
-    Returns the buffer (`capacity + per_tile` slots, the first `count` filled when `count <= capacity`), the
-    total `count` and the most transitions of one tile and of one tile row, all exact even when some did not
-    fit, so that a rerun can size the buffers."""
-    row_tiles = (a.spread.shape[0] - 2) // rows
-    col_tiles = (b.spread.shape[0] - 2) // cols
+    Returns, per tile and view (the tile, and its transpose when `symmetric`), its transitions in `per_tile`
+    slots (the first `count` filled when `count <= per_tile`), `count` and the most transitions of one row of
+    the view, exact even when some did not fit, so that the chunk can be run again with larger slots."""
     halo = functools.partial(
         _halo_tile, w=w, k=k, dt=dt, heading_invariant=heading_invariant, symmetric=symmetric
     )
@@ -304,69 +333,66 @@ def _sparse_rows(
         return halo(ta, tb, xa, xb), xa, xb
 
     def view(t, xa, xb, r0, c0, transposed):
-        """The kept entries of the tile (or of its transpose: rows from B, columns from A)."""
-        if transposed:
-            xa, xb = xb, xa
-            r0, c0 = c0, r0
-            d = t["point_cloud"].T
-            lin, ang = t["linear_t"], t["angular_t"]
-            theta, cos_term, sin_term = -t["theta"].T, t["cos_term"].T, -t["sin_term"].T
-            at_p, at_q = t["frame_b"], t["frame_a"]
-        else:
-            d, lin, ang = t["point_cloud"], t["linear"], t["angular"]
-            theta, cos_term, sin_term = t["theta"], t["cos_term"], t["sin_term"]
-            at_p, at_q = t["frame_a"], t["frame_b"]
+        """The kept entries of the tile, or of its transposed view (rows from B, columns from A) held in the
+        tile's layout."""
+        d = t["point_cloud"]
+        lin, ang = (t["linear_t"], t["angular_t"]) if transposed else (t["linear"], t["angular"])
         n, m = d.shape[0] - 2, d.shape[1] - 2
         s = _score(d, lin, ang, tau, dt)
-        allowed, i, j = _allowed(xa, xb, r0, c0, n, m, k)
-        keep = _minima(s, xa.clip, xb.clip, n, m) & (s[1:-1, 1:-1] <= 1) & allowed
-        fields = dict(point_cloud=d, linear=lin, angular=ang, score=s, theta=theta)
-        return _pick(keep, fields, i, j, cos_term, sin_term, at_p, at_q, per_row, per_tile)
+        allowed, i, j = _allowed(xa, xb, r0, c0, n, m, k, transposed)
+        keep = _minima(s, xa.clip, xb.clip, n, m, transposed) & (s[1:-1, 1:-1] <= 1) & allowed
+        fields = dict(point_cloud=d, linear=lin, angular=ang, score=s, theta=t["theta"])
+        return _pick(
+            keep,
+            fields,
+            i,
+            j,
+            t["cos_term"],
+            t["sin_term"],
+            t["frame_a"],
+            t["frame_b"],
+            per_row,
+            per_tile,
+            transposed,
+        )
 
-    def append(carry, found, keep=True):
-        buffer, count, most = carry
+    def emit(found, keep):
         (n, row_most), i, j, picked = found
-        n = jnp.where(keep, n, 0)
-        new = dict(
+        out = dict(
             i=i.astype(jnp.int32), j=j.astype(jnp.int32), **{f: picked[f].astype(dt) for f in _FLOAT_FIELDS}
         )
-        at = jnp.minimum(count, capacity)
-        buffer = {f: lax.dynamic_update_slice_in_dim(buffer[f], new[f], at, 0) for f in buffer}
-        return buffer, count + n, jnp.maximum(most, jnp.stack([n, jnp.where(keep, row_most, 0)]))
+        return out, jnp.where(keep, n, 0), jnp.where(keep, row_most, 0)
 
-    def step(carry, pair):
+    def step(_, pair):
         # Materialised in a conditional's branch: the halo tile feeds eight neighbour comparisons and the picks,
-        # and fused into each XLA would recompute it.
+        # and fused into each XLA would recompute it. Padding pairs (`-1`) skip the tile and find nothing.
+        real = pair[0] >= 0
         t, xa, xb = lax.cond(
-            pair[0] >= 0, tile, lambda p: jax.tree.map(jnp.zeros_like, jax.eval_shape(tile, p)), pair
+            real, tile, lambda p: jax.tree.map(jnp.zeros_like, jax.eval_shape(tile, p)), pair
         )
         r0, c0 = first_row + pair[0] * rows, pair[1] * cols
         if not symmetric:
-            return append(carry, view(t, xa, xb, r0, c0, False)), None
-        # A diagonal tile gives its entries once, from the transposed view: the dense kernel writes a diagonal
-        # tile's transpose over it, so its values (to the last bit) are those of the transposed tile.
-        carry = append(carry, view(t, xa, xb, r0, c0, False), pair[0] != pair[1])
-        return append(carry, view(t, xa, xb, r0, c0, True)), None
+            out = [emit(view(t, xa, xb, r0, c0, False), real)]
+        else:
+            # A diagonal tile gives its entries once, from the transposed view: the dense kernel writes a
+            # diagonal tile's transpose over it, so its values (to the last bit) are those of the transposed
+            # tile.
+            out = [
+                emit(view(t, xa, xb, r0, c0, False), real & (pair[0] != pair[1])),
+                emit(view(t, xa, xb, r0, c0, True), real),
+            ]
+        return None, jax.tree.map(lambda *x: jnp.stack(x), *out)
 
-    if symmetric:
-        pairs = [(r, c) for r in range(row_tiles) for c in range(r, col_tiles)]
-    else:
-        pairs = [(r, c) for r in range(row_tiles) for c in range(col_tiles)]
-    size = capacity + per_tile
-    buffer = {f: jnp.zeros((size,), jnp.int32) for f in _INT_FIELDS} | {
-        f: jnp.zeros((size,), dt) for f in _FLOAT_FIELDS
-    }
-    carry = (buffer, jnp.zeros((), jnp.int32), jnp.zeros((2,), jnp.int32))
-    buffer, count, most = lax.scan(step, carry, jnp.asarray(pairs, dtype=jnp.int32))[0]
-    return buffer, count, most
+    return lax.scan(step, None, pairs)[1]  # each leaf (chunk, views, ...)
 
 
 @eqx.filter_jit
-def _buffers(
+def _chunk(
     positions,
     extra_a,
     extra_b,
     tau,
+    pairs,
     *,
     window,
     joint_weights,
@@ -374,10 +400,11 @@ def _buffers(
     tile,
     mesh,
     heading_invariant,
-    capacity,
     per_tile,
     per_row,
 ):
+    """One chunk of tiles, on every device: `_sparse_rows` after `_setup` (O(frames) work per call, against
+    O(chunk · tile²) in the tiles)."""
     s = _setup(positions, None, window, joint_weights, None, dtype, tile, mesh, dense=False)
     devices = device_count(mesh)
     per_device = s["a"].spread.shape[1] - 2
@@ -390,11 +417,10 @@ def _buffers(
         dt=s["dt"],
         heading_invariant=heading_invariant,
         symmetric=s["symmetric"],
-        capacity=capacity,
         per_tile=per_tile,
         per_row=per_row,
     )
-    return map_row_blocks(kernel, mesh, (s["a"], extra_a, s["firsts"]), (s["b"], extra_b, s["w"], tau))
+    return map_row_blocks(kernel, mesh, (s["a"], extra_a, s["firsts"]), (s["b"], extra_b, s["w"], tau, pairs))
 
 
 def _host(x) -> np.ndarray:
@@ -436,7 +462,9 @@ def sparse_transitions(
     dtype=jnp.float32,
     tile: int = 600,
     mesh: Mesh | None = None,
-    capacity: int | None = None,
+    chunk: int = 64,
+    per_tile: int = 1024,
+    per_row: int = 8,
 ) -> TransitionSet:
     """The transitions `transition_mask(transition_database(...), thresholds)` marks, without a W × W matrix.
 
@@ -452,8 +480,12 @@ def sparse_transitions(
     - `tile`: windows per tile side (memory O(tile²)).
     - `mesh`: a `jax.sharding.Mesh`: windows leaving are split into one contiguous block per device (across
         processes too, after `jax.distributed.initialize()`); the result is the same, gathered on every host.
-    - `capacity`: transitions the buffer holds per device (default: 8 per window). When more are found, the
-        kernel runs again with a buffer of the exact size (it counts what it could not keep).
+    - `chunk`: tiles per compiled call. The tile loop runs on the host in chunks of tiles (one compilation,
+        fixed shapes), each chunk's transitions copied out into host buffers that grow, so the transitions'
+        number never makes a finished tile run again.
+    - `per_tile`, `per_row`: the slots a tile (and one of its rows) has for its transitions to start with. A
+        chunk with a tile that finds more (the kernel counts what it could not keep) runs again, that chunk
+        alone, with slots sized from the counts, which the chunks after it keep.
 
     **Returns:**
 
@@ -479,14 +511,20 @@ def sparse_transitions(
     per_device, col_count = rows * -(-n // (rows * devices)), cols * -(-n // cols)
     extra = lambda count: _Extra(**_window_fields(frames, k, count, 1, p, ell))
     extra_a, extra_b = extra(devices * per_device), extra(col_count)
-    windows = sum(f - k + 1 for f in frames)
-    capacity = -(-8 * windows // devices) if capacity is None else capacity
-    if not isinstance(capacity, int) or capacity < 1:
-        raise ValueError(f"sparse_transitions: `capacity` must be a positive int, got {capacity!r}")
-    per_row = min(8, cols)
-    per_tile = min(1024, rows * per_row)
+    for name, value in (("chunk", chunk), ("per_tile", per_tile), ("per_row", per_row)):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"sparse_transitions: `{name}` must be a positive int, got {value!r}")
+    per_row = min(per_row, cols)
+    per_tile = min(per_tile, rows * per_row)
+    row_tiles, col_tiles = per_device // rows, col_count // cols
+    if devices == 1 and rows == cols:  # `_setup`'s symmetric case: the tiles on and above the diagonal
+        pairs = [(r, c) for r in range(row_tiles) for c in range(r, col_tiles)]
+    else:
+        pairs = [(r, c) for r in range(row_tiles) for c in range(col_tiles)]
+    chunk = min(chunk, len(pairs))
+    pairs = np.asarray(pairs + [(-1, -1)] * (-len(pairs) % chunk), dtype=np.int32).reshape(-1, chunk, 2)
     run = functools.partial(
-        _buffers,
+        _chunk,
         jnp.asarray(x),
         extra_a,
         extra_b,
@@ -498,17 +536,39 @@ def sparse_transitions(
         mesh=mesh,
         heading_invariant=heading_invariant,
     )
-    while True:
-        buffer, count, most = run(capacity=capacity, per_tile=per_tile, per_row=per_row)
-        count, most = _host(count), _host(most).max(axis=0)
-        if count.max() <= capacity and most[0] <= per_tile and most[1] <= per_row:
-            break
-        # Sized from the exact counts; powers of two so that reruns of similar libraries share compilations.
-        grow = lambda size, need: max(size, 1 << int(need - 1).bit_length())
-        capacity, per_row = grow(capacity, count.max()), min(grow(per_row, most[1]), cols)
-        per_tile = min(grow(per_tile, most[0]), rows * per_row)
-    buffer = {name: _host(v) for name, v in buffer.items()}
-    found = {name: np.concatenate([v[d, : count[d]] for d in range(devices)]) for name, v in buffer.items()}
+    grow = lambda size, need: max(size, 1 << int(need - 1).bit_length())
+    parts = {name: [] for name in _INT_FIELDS + _FLOAT_FIELDS}
+
+    def collect(out, slots):
+        """Copies a chunk's transitions to the host; False (and nothing copied) if some did not fit."""
+        nonlocal per_tile, per_row
+        out, count, most = out
+        count, most = _host(count), _host(most)  # (devices, chunk, views)
+        if count.max() > slots[0] or most.max() > slots[1]:
+            # Sized from the exact counts; powers of two so that similar libraries share compilations.
+            per_row = min(grow(per_row, int(most.max())), cols)
+            per_tile = min(grow(per_tile, int(count.max())), rows * per_row)
+            return False
+        filled = np.arange(slots[0]) < count[..., None]
+        for name in parts:
+            parts[name].append(_host(out[name])[filled])
+        return True
+
+    # One chunk in flight while the previous one is copied out (JAX dispatches asynchronously).
+    pending = None
+    for block in [*pairs, None]:
+        ahead = (
+            None
+            if block is None
+            else (block, (per_tile, per_row), run(block, per_tile=per_tile, per_row=per_row))
+        )
+        if pending is not None:
+            done, slots, out = pending
+            while not collect(out, slots):
+                slots = (per_tile, per_row)
+                out = run(done, per_tile=per_tile, per_row=per_row)
+        pending = ahead
+    found = {name: np.concatenate(v) for name, v in parts.items()}
     clip, start, _ = window_layout(frames, k)
     offsets = np.concatenate([[0], np.cumsum(frames)])
     # Concatenated window w of clip c is database window w − c (k − 1): each earlier clip boundary drops the
