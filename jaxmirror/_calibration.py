@@ -158,20 +158,26 @@ def _inverse_normal_matrix(jacobian: Float[ArrayLike, "m p"]) -> tuple[Float[Arr
     return covariance, condition
 
 
-def _levenberg_marquardt(residuals, value_and_jacobian, u0, args, *, rtol, atol, max_steps):
+def _levenberg_marquardt(residuals, u0, args, *, rtol, atol, max_steps, value_and_jacobian=None):
     """Levenberg–Marquardt (Marquardt's diagonal damping) on `residuals(u, *args)`, written out: one
     forward-mode pass gives the residuals and their Jacobian together at each step (`p` tangents of one
     `forward_project`), where `optx.least_squares` linearises the residuals and materialises the Jacobian
     again inside its linear solves (several passes per step). Termination is optimistix's Cauchy test on the
     step and on the cost (`atol + rtol |·|`, max norm). The solution carries implicit derivatives with respect
     to `args` (forward and reverse mode) through the optimality condition `Jᵀr = 0`, as optimistix's
-    `ImplicitAdjoint` gives them. `args[0]` holds one observation per residual. Returns the solution, an
-    `optx.RESULTS` and the steps taken."""
+    `ImplicitAdjoint` gives them. `value_and_jacobian(u, *args)` gives the residuals and their Jacobian
+    (default: `jax.jacfwd` of `residuals`). Returns the solution, an `optx.RESULTS` and the steps taken."""
+
+    if value_and_jacobian is None:
+
+        def value_and_jacobian(u, *args):
+            jacobian, r = jax.jacfwd(lambda v: (residuals(v, *args),) * 2, has_aux=True)(u)
+            return r, jacobian
 
     def solve(args):
         args = jax.lax.stop_gradient(args)
         p = u0.shape[0]
-        m = args[0].size  # a residual per observed coordinate
+        m = jax.eval_shape(lambda u: residuals(u, *args), u0).shape[0]
 
         # One evaluation of the residuals and their Jacobian per iteration, at `trial`: the first iteration
         # evaluates the start (and counts no step), the others a step. The evaluation (a `forward_project`
@@ -425,12 +431,12 @@ def calibrate_conic(
 
         value, solver_result, num_steps = _levenberg_marquardt(
             residuals,
-            value_and_jacobian,
             u0,
             (image_points, scene_points, context),
             rtol=solver.rtol,
             atol=solver.atol,
             max_steps=max_steps,
+            value_and_jacobian=value_and_jacobian,
         )
     else:
         solution = optx.least_squares(

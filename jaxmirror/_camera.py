@@ -2,6 +2,7 @@
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._misc import check_finite, check_shape, float_array, is_concrete, unit
@@ -60,13 +61,16 @@ class Camera(eqx.Module):
             centre=self.centre,
             rotation=self.rotation,
         )
-        if is_concrete(self.focal_length) and not self.focal_length > 0:
+        # numpy on the concrete values: inside a trace (a constant closed over by a jitted function) a jnp
+        # operation gives a tracer even of a constant, which bool() cannot read
+        if is_concrete(self.focal_length) and not np.asarray(self.focal_length) > 0:
             raise ValueError(f"focal_length must be positive, got {self.focal_length}")
-        if is_concrete(self.pixel_pitch) and not self.pixel_pitch > 0:
+        if is_concrete(self.pixel_pitch) and not np.asarray(self.pixel_pitch) > 0:
             raise ValueError(f"pixel_pitch must be positive, got {self.pixel_pitch}")
         if is_concrete(self.rotation):
-            err = jnp.max(jnp.abs(self.rotation.T @ self.rotation - jnp.eye(3)))
-            if not err < _ROTATION_TOLERANCE or not jnp.linalg.det(self.rotation) > 0:
+            rotation = np.asarray(self.rotation)
+            err = np.max(np.abs(rotation.T @ rotation - np.eye(3)))
+            if not err < _ROTATION_TOLERANCE or not np.linalg.det(rotation) > 0:
                 raise ValueError(f"rotation must be a proper rotation matrix, got {self.rotation}")
 
     def pixel_to_metric(self, uv: Float[ArrayLike, "2"]) -> Float[Array, "2"]:

@@ -10,6 +10,7 @@ from collections.abc import Callable, Sequence
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._misc import check_finite, check_shape, float_array, is_concrete, safe_sqrt, unit
@@ -291,7 +292,7 @@ class Conic(MirrorOfRevolution):
         **Returns:** the `Conic` with `A = 0`, `B = −4p`, `C = −4p · vertex`.
         """
         v, p = float_array(vertex), float_array(focal_length)
-        opening = -1 if is_concrete(p) and p < 0 else 1
+        opening = -1 if is_concrete(p) and np.asarray(p) < 0 else 1
         return cls(jnp.zeros_like(p), -4 * p, -4 * p * v, opening=opening)
 
     def implicit(self, x):
@@ -370,7 +371,7 @@ class RevolutionSurface(MirrorOfRevolution):
     def __check_init__(self):
         check_shape("radius", self.radius, ())
         check_finite("RevolutionSurface", radius=self.radius)
-        if is_concrete(self.radius) and not self.radius > 0:
+        if is_concrete(self.radius) and not np.asarray(self.radius) > 0:
             raise ValueError(f"radius must be positive, got {self.radius}")
         if not callable(self.profile):
             raise ValueError(f"profile must be callable, got {type(self.profile)}")
