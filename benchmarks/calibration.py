@@ -116,8 +116,10 @@ def rig_benchmark(quick: bool) -> None:
     scipy_times = []
     for _ in range(2):
         begin = time.perf_counter()
+        # Tolerances 1e-8: at 1e-10 scipy walks the problem's flat valley on finite-difference Jacobians for
+        # over 400 evaluations (0.13 s each) without stopping, and its answer moves by under 0.1 sd.
         fit = least_squares(
-            fun, x0, jac_sparsity=sparsity, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, method="trf"
+            fun, x0, jac_sparsity=sparsity, x_scale="jac", xtol=1e-8, ftol=1e-8, gtol=1e-8, method="trf"
         )
         scipy_times.append(time.perf_counter() - begin)
     t_scipy = min(scipy_times)
@@ -132,7 +134,7 @@ def rig_benchmark(quick: bool) -> None:
         f"+ {6 * views} pose unknowns"
     )
     print(
-        f"jaxmirror.calibrate_rig: {calibration.result}, {int(calibration.num_steps)} steps, rms "
+        f"jaxmirror.calibrate_rig: successful {bool(calibration.result == jm.FitResult.successful)}, {int(calibration.num_steps)} steps, rms "
         f"{float(calibration.rms_residual):.4f} px; |error| / sd {np.round(np.abs(theta - truth_theta) / np.asarray(calibration.sd), 2)}"
     )
     rms_scipy = float(np.sqrt(np.sum(fit.fun**2) / (2 * int(np.sum(used)))))
