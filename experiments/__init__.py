@@ -9,6 +9,12 @@ EXPERIMENTS: tuple[str, ...] = (
     "recovery_paper",
     "conic_noise",
 )
+
+# Studies that run alone only (`python -m experiments.NAME`, with the same flags and summary.md), not in the
+# main job: rig_calibration's default run compiles two calibrations and a bound of forward_project's
+# linearisation, over a minute on 2 cores before its first trial, beyond the main job's 5-minute budget.
+STANDALONE: tuple[str, ...] = ("rig_calibration",)
+
 # The order `python -m experiments` starts them in, the longest default run first (measured on 2 cores), so
 # that studies run side by side finish close together.
 LONGEST_FIRST: tuple[str, ...] = (
