@@ -105,13 +105,11 @@ def _run_all(names, args, jobs):
             log = open(args.out / name / LOG_NAME, "w")
             print(f"== {name} (log: {args.out / name / LOG_NAME})", flush=True)
             share = free_shares.pop()
-            process = subprocess.Popen(
-                _command(name, args),
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                env=env,
-                preexec_fn=None if share is None else lambda share=share: os.sched_setaffinity(0, share),
-            )
+            process = subprocess.Popen(_command(name, args), stdout=log, stderr=subprocess.STDOUT, env=env)
+            if share is not None:
+                # set from here, not by `preexec_fn` (a fork of this multithreaded process): the child is
+                # still importing, and XLA's threads, started later, inherit the mask
+                os.sched_setaffinity(process.pid, share)
             running[name] = (process, log, time.perf_counter(), share)
         time.sleep(0.2)
         for name, (process, log, started, share) in list(running.items()):
