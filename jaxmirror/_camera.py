@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._misc import check_finite, check_shape, float_array, is_concrete, unit
+from ._misc import check_finite, check_positive, check_shape, float_array, is_concrete, unit
 
 # The largest entry of RᵀR − I accepted for a rotation matrix.
 _ROTATION_TOLERANCE = 1e-6
@@ -61,13 +61,9 @@ class Camera(eqx.Module):
             centre=self.centre,
             rotation=self.rotation,
         )
-        # numpy on the concrete values: inside a trace (a constant closed over by a jitted function) a jnp
-        # operation gives a tracer even of a constant, which bool() cannot read
-        if is_concrete(self.focal_length) and not np.asarray(self.focal_length) > 0:
-            raise ValueError(f"focal_length must be positive, got {self.focal_length}")
-        if is_concrete(self.pixel_pitch) and not np.asarray(self.pixel_pitch) > 0:
-            raise ValueError(f"pixel_pitch must be positive, got {self.pixel_pitch}")
+        check_positive(focal_length=self.focal_length, pixel_pitch=self.pixel_pitch)
         if is_concrete(self.rotation):
+            # numpy on the concrete value (as in `_misc.all_finite`)
             rotation = np.asarray(self.rotation)
             err = np.max(np.abs(rotation.T @ rotation - np.eye(3)))
             if not err < _ROTATION_TOLERANCE or not np.linalg.det(rotation) > 0:

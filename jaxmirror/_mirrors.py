@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._misc import check_finite, check_shape, float_array, is_concrete, safe_sqrt, unit
+from ._misc import check_finite, check_positive, check_shape, float_array, is_concrete, safe_sqrt, unit
 
 
 class MirrorOfRevolution(eqx.Module):
@@ -371,8 +371,7 @@ class RevolutionSurface(MirrorOfRevolution):
     def __check_init__(self):
         check_shape("radius", self.radius, ())
         check_finite("RevolutionSurface", radius=self.radius)
-        if is_concrete(self.radius) and not np.asarray(self.radius) > 0:
-            raise ValueError(f"radius must be positive, got {self.radius}")
+        check_positive(radius=self.radius)
         if not callable(self.profile):
             raise ValueError(f"profile must be callable, got {type(self.profile)}")
         out = jax.eval_shape(self.profile, jax.ShapeDtypeStruct((), self.radius.dtype))

@@ -38,6 +38,14 @@ def check_finite(owner: str, **fields) -> None:
             raise ValueError(f"{owner}: `{name}` must be finite, got {x}")
 
 
+def check_positive(**fields) -> None:
+    """Raise `ValueError` naming the field unless each concrete one of `fields` is positive (tracers pass)."""
+    for name, x in fields.items():
+        # numpy, as in `all_finite`: a jnp comparison inside a trace is a tracer even of a constant
+        if is_concrete(x) and not np.asarray(x) > 0:
+            raise ValueError(f"{name} must be positive, got {x}")
+
+
 def check_shape(name: str, x: Array, shape: tuple[int, ...]) -> None:
     """Raise `ValueError` naming `name` unless `x.shape == shape`."""
     if x.shape != shape:
