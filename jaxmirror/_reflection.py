@@ -124,7 +124,7 @@ _NEWTON = optx.Newton(rtol=1e-12, atol=1e-14)
 _LEVENBERG_MARQUARDT = optx.LevenbergMarquardt(rtol=1e-12, atol=1e-14)
 
 # Points per tile of the initial-guess search: a tile's (points × grid) scores stay in cache.
-_GUESS_TILE = 512
+_GUESS_TILE = 1024
 
 
 class _GuessTable(eqx.Module):
@@ -146,29 +146,39 @@ def _guess_table(camera: Camera, mirror: MirrorOfRevolution, grid: int) -> _Gues
     return _GuessTable(points, jax.vmap(mirror.reflect)(points, rays), hit)
 
 
+def _first_argmax(scores: Float[Array, "t g"]) -> Int[Array, " t"]:
+    """`jnp.argmax(scores, axis=1)` (the first index attaining the maximum) as one integer max: each score's
+    bits, made monotone, with its low bits replaced by the reversed index. XLA lowers `argmax` on the CPU to a
+    scalar (value, index) reduction, four times slower than the scores themselves; the packed key is a plain
+    vectorised max. Scores closer than the dropped low bits (a relative 2⁻⁴⁴ for 256 rays) count as equal."""
+    g = scores.shape[1]
+    integer = jnp.dtype(f"int{8 * scores.dtype.itemsize}")
+    bits = jax.lax.bitcast_convert_type(scores, integer)
+    # Two's-complement order of the bits is the float order for positive scores and reversed for negative.
+    key = jnp.where(bits < 0, bits ^ jnp.iinfo(integer).max, bits)
+    mask = (1 << max(1, (g - 1).bit_length())) - 1
+    key = (key & ~mask) | (mask - jnp.arange(g, dtype=integer))[None]
+    return mask - (jnp.max(key, axis=1) & mask)
+
+
 def _initial_guesses(table: _GuessTable, scene_points: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
     """For each scene point, the grid mirror point whose reflected ray points most nearly at it."""
-    # The cosine ⟨d, P − q⟩ / ‖P − q‖ for every point P and grid ray (q, d), from one matrix product per tile:
-    # P · [d | −2q] gives ⟨d, P⟩ and −2⟨q, P⟩ for the whole tile at once.
-    weights = jnp.concatenate([table.reflected.T, -2 * table.points.T], axis=1)
-    offset = jnp.sum(table.points * table.reflected, axis=1)
-    squares = jnp.sum(table.points**2, axis=1)
-    g = table.points.shape[0]
+    q, d = table.points, table.reflected
 
     def best(points):
-        products = points @ weights
-        along = products[:, :g] - offset[None]
-        dist2 = products[:, g:] + squares[None] + jnp.sum(points**2, axis=1, keepdims=True)
-        cosine = jnp.where(table.hit[None], along * jax.lax.rsqrt(jnp.maximum(dist2, tiny(dist2))), -jnp.inf)
-        # (On a tile, argmax beats main's per-point "max, then the first index attaining it": 105 ms against
-        # 229 ms for 10⁵ points on 2 cores, same indices.)
-        return jnp.argmax(cosine, axis=1)
+        # The score cos·|cos| of the angle between the ray (q, d) and P − q: ordered as the cosine, without
+        # its square root. Written out per component, so that the scores fuse into their max in one pass.
+        to_scene = [points[:, k, None] - q[None, :, k] for k in range(3)]
+        along = sum(to_scene[k] * d[None, :, k] for k in range(3))
+        dist2 = sum(to_scene[k] ** 2 for k in range(3))
+        score = along * jnp.abs(along) / jnp.maximum(dist2, tiny(dist2))
+        return _first_argmax(jnp.where(table.hit[None], score, -jnp.inf))
 
     n = scene_points.shape[0]
     tile = min(n, _GUESS_TILE)
     padded = jnp.pad(scene_points, ((0, -n % tile), (0, 0)))
     index = jax.lax.map(best, padded.reshape(-1, tile, 3)).reshape(-1)[:n]
-    return table.points[index]
+    return q[index]
 
 
 # The solver works on tiles of points as triples of `(t,)` arrays, with the 3-vector algebra written out
@@ -197,35 +207,76 @@ def _sub(a, b):
     return tuple(ai - bi for ai, bi in zip(a, b, strict=True))
 
 
-def _unit(a):
-    norm = _norm(a)
-    return _scale(1 / jnp.where(norm > 0, norm, 1.0), a)
+def _reciprocal(norm):
+    return 1 / jnp.where(norm > 0, norm, 1.0)
 
 
 def _cross(a, b):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
-def _residual_columns(mirror, x, scene_points, centre):
-    """`reflection_residual` of the points `x` and `scene_points`, triples of `(t,)` arrays."""
+def _residual_columns(mirror, x, scene_points, centre, *, jacobian=False):
+    """`reflection_residual` of the points `x` and `scene_points`, triples of `(t,)` arrays; with `jacobian`
+    also its Jacobian `∂r/∂x`, as three columns (triples).
+
+    The Jacobian is written out by the chain rule through the unit vectors (`d(a/|a|) = (I − â âᵀ) da / |a|`)
+    and shares their reciprocal norms: half the flops of three `jax.jvp`s of the residual, whose
+    differentiated divisions and square roots XLA keeps apart."""
     points = jnp.stack(x, axis=-1)
-    g = jax.vmap(mirror.gradient)(points)
+    gradient = jax.vmap(mirror.gradient)
+    g = gradient(points)
     g = (g[:, 0], g[:, 1], g[:, 2])
     f = jax.vmap(mirror.implicit)(points)
-    n = _unit(g)
-    to_centre = tuple(ci - xi for ci, xi in zip(centre, x, strict=True))
-    h = _unit(_add(_unit(_sub(scene_points, x)), _unit(to_centre)))
-    scale = _norm(g) * _norm(to_centre)
-    return _add(_sub(n, _scale(_dot(n, h), h)), _scale(f / jnp.where(scale > 0, scale, 1.0), h))
+    g_norm, to_scene, to_centre = _norm(g), _sub(scene_points, x), _sub(centre, x)
+    centre_norm = _norm(to_centre)
+    inverse_g, inverse_scene, inverse_centre = (
+        _reciprocal(a) for a in (g_norm, _norm(to_scene), centre_norm)
+    )
+    n = _scale(inverse_g, g)
+    u, v = _scale(inverse_scene, to_scene), _scale(inverse_centre, to_centre)
+    w = _add(u, v)
+    inverse_w = _reciprocal(_norm(w))
+    h = _scale(inverse_w, w)
+    scale = g_norm * centre_norm
+    s = f / jnp.where(scale > 0, scale, 1.0)
+    nh = _dot(n, h)
+    r = _add(_sub(n, _scale(nh, h)), _scale(s, h))
+    if not jacobian:
+        return r
+    zero, one = jnp.zeros_like(x[0]), jnp.ones_like(x[0])
+    columns = []
+    for k in range(3):
+        # The Hessian's column k (constant for a conic: XLA folds it).
+        e = jnp.stack([one if i == k else zero for i in range(3)], axis=-1)
+        hk = jax.jvp(gradient, (points,), (e,))[1]
+        hk = (hk[:, 0], hk[:, 1], hk[:, 2])
+        n_hk = _dot(n, hk)
+        dn = _scale(inverse_g, _sub(hk, _scale(n_hk, n)))
+        # u = (P − x)/|P − x| and v = (c − x)/|c − x| move with −x: du = (u u_k − e_k)/|P − x|, dv alike.
+        dw = tuple(
+            inverse_scene * (u[i] * u[k] - (i == k)) + inverse_centre * (v[i] * v[k] - (i == k))
+            for i in range(3)
+        )
+        dh = _scale(inverse_w, _sub(dw, _scale(_dot(h, dw), h)))
+        # s = F / (|∇F| |c − x|): ∂F/∂x_k = ∇F_k, ∂|∇F|/∂x_k = ⟨n, H_k⟩, ∂|c − x|/∂x_k = −v_k.
+        ds = g[k] * inverse_g * inverse_centre - s * (n_hk * inverse_g - v[k] * inverse_centre)
+        d_nh = _dot(dn, h) + _dot(n, dh)
+        columns.append(_add(_add(dn, _scale(s - nh, dh)), _scale(ds - d_nh, h)))
+    return r, columns
 
 
 def _solve3(c0, c1, c2, b):
     """`J⁻¹ b` for the matrices `J = [c0 c1 c2]` given by their columns (triples), by the adjugate: a closed
     form of a few dozen flops, where a batched LAPACK LU of 3 × 3 matrices costs a library call per point. A
-    singular `J` gives a non-finite result, which the callers treat as failure."""
+    singular `J` gives a non-finite result, which the callers treat as failure.
+
+    Each component ends in a division by the determinant, not a product with its reciprocal: XLA's CPU fusion
+    does not duplicate a division into several consumers, so the three components are computed once each,
+    instead of inside every consumer of the step (the new point and the convergence tests), each of which
+    would recompute the whole Jacobian."""
     a0, a1, a2 = _cross(c1, c2), _cross(c2, c0), _cross(c0, c1)
-    inverse_det = 1 / _dot(c0, a0)
-    return (_dot(a0, b) * inverse_det, _dot(a1, b) * inverse_det, _dot(a2, b) * inverse_det)
+    det = _dot(c0, a0)
+    return (_dot(a0, b) / det, _dot(a1, b) / det, _dot(a2, b) / det)
 
 
 def _newton_tile(mirror, scene_points, centre, x0, *, rtol, atol, max_steps, damped):
@@ -238,14 +289,12 @@ def _newton_tile(mirror, scene_points, centre, x0, *, rtol, atol, max_steps, dam
     finite; the tile stops when every point has, or after `max_steps`. Written out rather than vmapping
     `optx.root_find`: over 10⁵ points the generic solver's LU solves and bookkeeping cost several times the
     arithmetic, and a tile runs only as long as its own slowest point, not the slowest of all."""
-    residual = lambda x: _residual_columns(mirror, x, scene_points, centre)
-    zero, one = jnp.zeros_like(x0[0]), jnp.ones_like(x0[0])
-    basis = [tuple(one if i == k else zero for i in range(3)) for k in range(3)]
+    residual = functools.partial(_residual_columns, mirror, scene_points=scene_points, centre=centre)
+    zero = jnp.zeros_like(x0[0])
 
     def step(state):
         x, converged, failed, steps, damping, k = state
-        r = residual(x)
-        c0, c1, c2 = (jax.jvp(residual, (x,), (e,))[1] for e in basis)
+        r, (c0, c1, c2) = residual(x, jacobian=True)
         if damped:
             # (JᵀJ + λ diag(JᵀJ)) δ = Jᵀ r; the step is kept only if it lowers ‖r‖, and λ adapts.
             g = [[_dot(u, v) for v in (c0, c1, c2)] for u in (c0, c1, c2)]
