@@ -6,10 +6,10 @@ It is timed on a sample of points (evenly spread over the set) and extrapolated 
 (per-point cost times the number of points; the per-point solves are independent).
 
 It also measures the machine's double-precision peak with a `jnp.dot` of two 1024 × 1024 matrices, and
-counts the useful floating-point work of the projection: the guess search's matrix product and cosine per
-point and grid ray, plus, per Newton step taken, one residual with its 3 × 3 Jacobian (their flop count by
-XLA's cost analysis of `jm.reflection_residual` and its `jax.jacfwd`, per point). It prints the time that
-work would take at the peak, and how far the projection is from it.
+counts the useful floating-point work of the method `forward_project` runs: the guess search's score per
+point and grid ray, plus, per Newton step taken, one residual with its written-out 3 × 3 Jacobian, the 3 × 3
+solve and the termination test (`FLOPS_PER_SCORE`, `FLOPS_PER_NEWTON_STEP`, counted from the kernel's
+operations). It prints the time that work would take at the peak, and how far the projection is from it.
 
     python -m benchmarks.forward_projection [--quick]
 """
@@ -27,6 +27,14 @@ from scipy.optimize import fsolve  # noqa: E402
 
 import jaxmirror as jm  # noqa: E402
 from benchmarks._timing import print_table, timed  # noqa: E402
+
+# The guess search's score cos·|cos| = ⟨d, P − q⟩ |⟨d, P − q⟩| / ‖P − q‖² of a point P and a grid ray (q, d):
+# 3 subtractions, 10 flops for the two dot products, a product and a division, and a comparison in the max.
+FLOPS_PER_SCORE = 16
+# One Newton step of one point, counted from the operations of forward_project's kernel: the residual (81
+# flops: ∇F, F, four norms with their square roots and reciprocals), its Jacobian written out by the chain
+# rule and the adjugate solve (314, the Hessian of a conic folded), the update and the termination test (20).
+FLOPS_PER_NEWTON_STEP = 415
 
 
 def scipy_reference(camera, mirror, scene_points, grid: int):
@@ -121,20 +129,20 @@ def main(argv=None):
     dot = jax.jit(jnp.dot)
     _, t_dot, _ = timed(lambda: dot(a, a), repeats=5)
     peak = 2 * 1024**3 / t_dot
-    x, p = projection.mirror_points[0], scene_j[0]
-    residual = lambda x, p: jm.reflection_residual(mirror, x, p, camera.centre)
-    with_jacobian = jax.jit(lambda x, p: (residual(x, p), jax.jacfwd(residual)(x, p)))
-    newton_step = with_jacobian.lower(x, p).compile().cost_analysis()["flops"]
-    rays = grid * grid
-    # Guess search: a (t, 3) x (3, 2g) product (2 flops per multiply-add) and about 8 flops per cosine.
-    guess = n * rays * (2 * 3 * 2 + 8)
-    flops = guess + float(projection.steps.sum()) * newton_step
+    guess = n * grid * grid * FLOPS_PER_SCORE
+    flops = guess + float(projection.steps.sum()) * FLOPS_PER_NEWTON_STEP
     at_peak = flops / peak
     print(
         f"\npeak (jnp.dot 1024x1024 f64): {peak / 1e9:.1f} GFLOP/s; useful work {flops / 1e9:.2f} GFLOP "
-        f"(guess search {guess / 1e9:.2f}, {newton_step:.0f} flops per Newton step and point); at peak "
+        f"(guess search {guess / 1e9:.2f}, {FLOPS_PER_NEWTON_STEP} flops per Newton step and point); at peak "
         f"{at_peak * 1e3:.1f} ms; forward_project {t_jax * 1e3:.0f} ms = {t_jax / at_peak:.1f}x the time at peak "
         f"({flops / t_jax / 1e9:.2f} GFLOP/s)"
+    )
+    # Issue #19's targets for 10⁵ points.
+    speedup = t_scipy / t_jax
+    print(
+        f"targets: >= 1000x scipy: {speedup:.0f}x ({'met' if speedup >= 1000 else 'missed'}); within 20x of the "
+        f"time at peak: {t_jax / at_peak:.1f}x ({'met' if t_jax / at_peak <= 20 else 'missed'})"
     )
 
 

@@ -25,7 +25,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._camera import Camera
 from ._mirrors import MirrorOfRevolution
-from ._misc import float_array, is_concrete, safe_norm, tiny, unit
+from ._misc import float_array, is_concrete, tiny, unit
 
 
 class ProjectionStatus(eqx.Enumeration):
@@ -211,6 +211,10 @@ def _reciprocal(norm):
     return 1 / jnp.where(norm > 0, norm, 1.0)
 
 
+def _unit(a):
+    return _scale(_reciprocal(_norm(a)), a)
+
+
 def _cross(a, b):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
@@ -268,15 +272,26 @@ def _residual_columns(mirror, x, scene_points, centre, *, jacobian=False):
 def _solve3(c0, c1, c2, b):
     """`J⁻¹ b` for the matrices `J = [c0 c1 c2]` given by their columns (triples), by the adjugate: a closed
     form of a few dozen flops, where a batched LAPACK LU of 3 × 3 matrices costs a library call per point. A
-    singular `J` gives a non-finite result, which the callers treat as failure.
-
-    Each component ends in a division by the determinant, not a product with its reciprocal: XLA's CPU fusion
-    does not duplicate a division into several consumers, so the three components are computed once each,
-    instead of inside every consumer of the step (the new point and the convergence tests), each of which
-    would recompute the whole Jacobian."""
+    singular `J` gives a non-finite result, which the callers treat as failure."""
     a0, a1, a2 = _cross(c1, c2), _cross(c2, c0), _cross(c0, c1)
+    # Divisions rather than products with 1/det: within `_computed_once` a division with one consumer fuses,
+    # where a shared reciprocal would be a fusion of its own, recomputing the Jacobian.
     det = _dot(c0, a0)
     return (_dot(a0, b) / det, _dot(a1, b) / det, _dot(a2, b) / det)
+
+
+def _computed_once(*arrays):
+    """The arrays (of one shape), computed in one loop: XLA's CPU backend gives every elementwise output its
+    own fusion, which recomputes all it needs of the shared terms (a Newton step's Jacobian, three times over
+    for the step's three components, more for the convergence tests), but fuses the operands of one variadic
+    reduction into one multi-output loop that computes each shared term once. So each array is summed with a
+    zero over a new axis of length 2, all in one `lax.reduce` (exact: `a + 0 = a`, up to the sign of a zero)."""
+    return jax.lax.reduce(
+        [jnp.stack([a, jnp.zeros_like(a)], axis=-1) for a in arrays],
+        [jnp.zeros((), a.dtype) for a in arrays],
+        lambda xs, ys: [a + b for a, b in zip(xs, ys, strict=True)],
+        (arrays[0].ndim,),
+    )
 
 
 def _newton_tile(mirror, scene_points, centre, x0, *, rtol, atol, max_steps, damped):
@@ -299,14 +314,14 @@ def _newton_tile(mirror, scene_points, centre, x0, *, rtol, atol, max_steps, dam
             # (JᵀJ + λ diag(JᵀJ)) δ = Jᵀ r; the step is kept only if it lowers ‖r‖, and λ adapts.
             g = [[_dot(u, v) for v in (c0, c1, c2)] for u in (c0, c1, c2)]
             columns = [tuple(g[i][j] * (1 + damping * (i == j)) for i in range(3)) for j in range(3)]
-            dx = _solve3(*columns, (_dot(c0, r), _dot(c1, r), _dot(c2, r)))
+            dx = _computed_once(*_solve3(*columns, (_dot(c0, r), _dot(c1, r), _dot(c2, r))))
             trial = _sub(x, dx)
             r_trial = residual(trial)
             better = _dot(r_trial, r_trial) < _dot(r, r)
             x_new = tuple(jnp.where(better, a, b) for a, b in zip(trial, x, strict=True))
             damping = jnp.where(better, damping / 3, damping * 4)
         else:
-            dx = _solve3(c0, c1, c2, r)
+            dx = _computed_once(*_solve3(c0, c1, c2, r))
             x_new = _sub(x, dx)
         small = functools.reduce(
             jnp.logical_and, [jnp.abs(d) < atol + rtol * jnp.abs(a) for d, a in zip(dx, x_new, strict=True)]
@@ -344,7 +359,7 @@ def _newton_tile(mirror, scene_points, centre, x0, *, rtol, atol, max_steps, dam
 
 # Points per tile of the Newton search: small enough that a tile's state stays in cache and that a slow
 # point holds up few others, large enough to amortise the loop's per-iteration cost.
-_NEWTON_TILE = 1024
+_NEWTON_TILE = 4096
 
 
 def _written_out(solver) -> tuple[str, float, float] | None:
@@ -423,14 +438,16 @@ def _classify(camera, mirror, x, scene_point, converged):
     """The status of a converged reflection point: visible from the camera and lit by the scene point?"""
     camera, mirror, x, scene_point = jax.lax.stop_gradient((camera, mirror, x, scene_point))
     c = camera.centre
-    n = mirror.normal(x)
-    distance = safe_norm(x - c)
+    # (Vectors of 3 written out, as in the solver: vmapped, XLA gives each size-3 reduction a pass of its own.)
+    distance = _norm(x - c)
     # The camera sees x first along its ray, and nothing of the mirror lies between x and the scene point.
-    t_cam, hit_cam = mirror.intersect(c, unit(x - c))
+    t_cam, hit_cam = mirror.intersect(c, jnp.stack(_unit(x - c)))
     unoccluded = hit_cam & (jnp.abs(t_cam - distance) <= _FIRST_HIT_RTOL * distance)
     t_out, hit_out = mirror.intersect(x, scene_point - x, t_min=_LEAVING_T_MIN)
     unshadowed = ~hit_out | (t_out >= 1.0)
-    same_side = jnp.dot(n, scene_point - x) * jnp.dot(n, c - x) > 0
+    # On the normal's side as the camera: the sign of the product is the same with ∇F as with N = ∇F/‖∇F‖.
+    g = mirror.gradient(x)
+    same_side = _dot(g, scene_point - x) * _dot(g, c - x) > 0
     visible = mirror.on_sheet(x) & (camera.depth(x) > 0) & unoccluded & unshadowed & same_side
     m = camera.project(x)
     in_image = ProjectionStatus.where(camera.in_image(m), FOUND, OUTSIDE_IMAGE)
@@ -471,9 +488,9 @@ def _forward_project(camera, mirror, scene_points, table, *, solver, fallback_so
     def report(x, scene_point, converged):
         status = _classify(camera, mirror, x, scene_point, converged)
         g = mirror.gradient(x)
-        h = bisector(x, scene_point, camera.centre)
-        sine = safe_norm(jnp.cross(unit(g), h))
-        off_surface = jnp.abs(mirror.implicit(x)) / jnp.maximum(safe_norm(g), tiny(g))
+        h = _unit(_add(_unit(scene_point - x), _unit(camera.centre - x)))  # `bisector`, written out
+        sine = _norm(_cross(_unit(g), h))
+        off_surface = jnp.abs(mirror.implicit(x)) / jnp.maximum(_norm(g), tiny(g))
         return camera.project(x), status, sine, off_surface
 
     m, status, sine, off_surface = jax.vmap(report)(x, scene_points, converged)
