@@ -46,6 +46,7 @@ from ._conic_fit import FitResult
 from ._mirrors import Conic
 from ._misc import CentredFrame, is_concrete, safe_norm, tiny, unit
 from ._rig import Pose, Rig, rotation_matrix
+from ._solvers import GEODESIC_H, geodesic_acceleration
 from ._solvers import levenberg_marquardt as _written_out_lm
 
 _LEVENBERG_MARQUARDT = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
@@ -304,10 +305,11 @@ def _least_squares(residuals, solver, y0, args, max_steps):
     """`residuals(y, *args)` minimised from `y0` (a vector): optimistix's Levenberg–Marquardt (default max
     norm) runs as `calibrate_conic`'s written-out loop (one `jacfwd` per step; optimistix's own linearises
     and materialises the Jacobian again in its linear solves, and compiles several times slower), other
-    solvers through `optx.least_squares`. Returns the solution and the steps taken."""
+    solvers through `optx.least_squares`. Returns the solution and the steps taken. The written-out loop
+    carries geodesic acceleration: the ray-space problem has the reprojection problem's curved valleys."""
     if type(solver) is optx.LevenbergMarquardt and solver.norm is optx.max_norm:
         value, _, steps = _written_out_lm(
-            residuals, y0, args, rtol=solver.rtol, atol=solver.atol, max_steps=max_steps
+            residuals, y0, args, rtol=solver.rtol, atol=solver.atol, max_steps=max_steps, geodesic=True
         )
         return value, steps
     solution = optx.least_squares(
@@ -427,14 +429,49 @@ def _damped_step(blocks, damping):
     return du, dpose
 
 
+def _geodesic_acceleration(problem, blocks, damping, lin: _Linearised, y, step, observed):
+    """`geodesic_acceleration` of the blocked step `(du, dpose)` at `y`, over the points used at `y`; zero
+    where one of them is not seen at `y + hδ`."""
+    (u, pose_u), (du, dpose) = y, step
+    k, n = lin.used.shape
+    h = GEODESIC_H
+    scene = jax.vmap(lambda r, t, v: _view(problem, r, t, v))(
+        problem.rotations, problem.translations, pose_u + h * dpose
+    )
+    pixels, ok = _pixels(problem, u + h * du, scene.reshape(k * n, 3))
+    pixels, ok = pixels.reshape(k, n, 2), ok.reshape(k, n)
+    moved = jnp.where(lin.used[:, :, None], pixels - observed - lin.residuals, 0.0)
+    along = lin.rig_jacobian @ du + jnp.einsum("knij,kj->kni", lin.pose_jacobian, dpose)
+    jg = lin.rig_jacobian.reshape(k, 2 * n, -1)
+    jv = lin.pose_jacobian.reshape(k, 2 * n, 6)
+
+    def solve(curvature):
+        c = curvature.reshape(k, 2 * n)
+        return _damped_step(
+            blocks[:3] + (jnp.einsum("kmp,km->p", jg, c), jnp.einsum("kmj,km->kj", jv, c)), damping
+        )
+
+    a_rig, a_pose = geodesic_acceleration(solve, moved, along, (du, dpose))
+    seen = jnp.all(ok | ~lin.used)
+    return jnp.where(seen, jnp.concatenate([a_rig, a_pose.reshape(-1)]), 0.0)
+
+
 def _levenberg_marquardt(problem: _Problem, y0, observed, used, *, rtol, atol, max_steps):
     """Levenberg–Marquardt on the reprojection residuals, written out with the block structure: each step
     linearises once (`_linearise`: one forward-mode pass of one projection of every point) and solves the
     damped normal equations by the Schur complement of the pose blocks (`_damped_step`). The loop body holds
     the only projection of the solve: a step evaluates the trial point, accepts it (and its linearisation)
     if it lowers the cost without losing a point, and proposes the next trial from the accepted one, so the
-    projection is compiled once. Termination is optimistix's Cauchy test on the step and on the cost
-    (`atol + rtol |·|`, max norm), as in `calibrate_conic`. The solution carries implicit derivatives with
+    projection is compiled once. Each step carries Transtrum and Sethna's geodesic acceleration (2012,
+    "Improvements to the Levenberg–Marquardt algorithm for nonlinear least-squares minimization"): the
+    residuals' second directional derivative along the step `δ` (by a finite difference of one more
+    projection, without derivatives) gives the correction `a = −(JᵀJ + λD)⁻¹ Jᵀ r″(δ)`, and the trial is
+    `δ + a/2`, with `|a|` capped at `α |δ|` (α = 3/4). The rig's unknowns lie in long curved valleys (the
+    conic's B and C, the tilt and the offset trade against the poses): the straight step `δ` climbs the
+    valley's wall and LM crawls along it (hundreds of accepted steps of a third of the Gauss–Newton step
+    each); following the curvature takes a few tens. Termination is optimistix's Cauchy test on the step and
+    on the cost (`atol + rtol |·|`, max norm), as in `calibrate_conic`, also met by a trial that rounding
+    makes no better than the point it came from (the point is kept). The solution carries implicit derivatives with
     respect to the observed pixels through the optimality condition `Jᵀr = 0` (`lax.custom_root`), as
     optimistix's `ImplicitAdjoint` gives them.
 
@@ -461,7 +498,7 @@ def _levenberg_marquardt(problem: _Problem, y0, observed, used, *, rtol, atol, m
             better = jnp.isfinite(cost) & (cost <= cost_accepted) & keeps_points
             small_step = jnp.max(jnp.abs(delta) / (atol + rtol * jnp.abs(trial))) < 1
             small_change = jnp.abs(cost_accepted - cost) < atol + rtol * cost
-            converged = better & small_step & small_change
+            converged = small_step & small_change & (count > 0)
             keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(better, a, b), new, old)
             accepted = keep(trial, accepted)
             lin_accepted = keep(lin, lin_accepted)
@@ -472,7 +509,9 @@ def _levenberg_marquardt(problem: _Problem, y0, observed, used, *, rtol, atol, m
             )
             cost_accepted = jnp.where(better, cost, cost_accepted)
             du, dpose = _damped_step(blocks, damping)
-            delta = flatten(du, dpose)
+            delta = flatten(du, dpose) + _geodesic_acceleration(
+                problem, blocks, damping, lin_accepted, split(accepted), (du, dpose), observed
+            )
             return (
                 accepted + delta,
                 accepted,

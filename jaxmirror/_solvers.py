@@ -9,7 +9,17 @@ from ._misc import tiny
 
 
 def levenberg_marquardt(
-    residuals, u0, args, *, rtol, atol, max_steps, value_and_jacobian=None, has_aux=False, dogleg=False
+    residuals,
+    u0,
+    args,
+    *,
+    rtol,
+    atol,
+    max_steps,
+    value_and_jacobian=None,
+    has_aux=False,
+    dogleg=False,
+    geodesic=False,
 ):
     """Levenberg–Marquardt (Marquardt's diagonal damping) on `residuals(u, *args)`, written out: one
     forward-mode pass gives the residuals and their Jacobian together at each step (`p` tangents of one
@@ -26,7 +36,12 @@ def levenberg_marquardt(
     step by least squares (`jnp.linalg.lstsq`, an SVD: rank-deficient Jacobians give the minimum-norm step,
     as `lx.SVD`) or the Cauchy step, or their interpolation, within a trust region whose size is relative to
     the Gauss–Newton step (1 at the start), accepted when the cost falls by at least 1 % of the predicted
-    reduction, grown 3.5× above 99 %, shrunk 4× on rejection (`optx.ClassicalTrustRegion`'s constants)."""
+    reduction, grown 3.5× above 99 %, shrunk 4× on rejection (`optx.ClassicalTrustRegion`'s constants).
+
+    With `geodesic`, each Levenberg–Marquardt step carries Transtrum and Sethna's geodesic acceleration
+    (`geodesic_acceleration`, one more evaluation of the residuals per step): for residuals whose minimum lies
+    in a long curved valley, where the straight step climbs the valley's wall and the damping keeps it to a
+    fraction of the Gauss–Newton step."""
 
     if value_and_jacobian is None:
 
@@ -68,9 +83,10 @@ def levenberg_marquardt(
             keep = lambda new, old: jnp.where(accept, new, old)
             u, r, jacobian = keep(trial, u), keep(r_new, r), keep(jacobian_new, jacobian)
             aux = jax.tree.map(keep, aux_new, aux)
-            # (the dogleg also stops at a rejected trial within the tolerances of the kept point: at a
-            # zero-residual solution the trust region otherwise shrinks until rounding happens to accept)
-            converged = started & (better | dogleg) & small_step & small_change
+            # (a trial within the tolerances of the kept point stops the solve even where rounding makes it
+            # no better: at a zero-residual solution the damping otherwise grows, or the trust region
+            # shrinks, until rounding happens to accept)
+            converged = started & small_step & small_change
             # the next trial step from the kept point
             if dogleg:
                 delta, predicted = _dogleg_step(jacobian, r, damping)
@@ -78,6 +94,11 @@ def levenberg_marquardt(
                 gram = jacobian.T @ jacobian
                 lhs = gram + damping * jnp.diag(jnp.diagonal(gram)) + tiny(gram) * jnp.eye(p)
                 delta = -jnp.linalg.solve(lhs, jacobian.T @ r)
+                if geodesic:
+                    moved = residuals(u + GEODESIC_H * delta, *args) - r
+                    delta = delta + geodesic_acceleration(
+                        lambda b: -jnp.linalg.solve(lhs, jacobian.T @ b), moved, jacobian @ delta, delta
+                    )
             true = jnp.asarray(True)
             return u, r, jacobian, aux, damping, k + started, converged, true, u + delta, delta, predicted
 
@@ -122,6 +143,35 @@ def levenberg_marquardt(
     u = implicit(jax.lax.stop_gradient(u), args)
     result = optx.RESULTS.where(converged, optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached)
     return (u, result, k, aux) if has_aux else (u, result, k)
+
+
+GEODESIC_H = 0.1
+
+
+def geodesic_acceleration(solve, moved, along, delta, h=GEODESIC_H, alpha=0.75):
+    """Half Transtrum and Sethna's geodesic acceleration of a Levenberg–Marquardt step `δ` (2012, "Improvements
+    to the Levenberg–Marquardt algorithm for nonlinear least-squares minimization"): `a = −(JᵀJ + λD)⁻¹ Jᵀ r″`,
+    with the residuals' second directional derivative along `δ` by a finite difference,
+    `r″ ≈ (2/h)((r(u + hδ) − r(u))/h − Jδ)`, and `|a|` capped at `α |δ|`, so that the trial `δ + a/2` follows
+    the curvature of the valley the straight step would climb out of.
+
+    **Arguments:**
+
+    - `solve`: `b ↦ −(JᵀJ + λD)⁻¹ Jᵀ b`, the damped solve of the step (any pytree structure of `δ`).
+    - `moved`: `r(u + hδ) − r(u)`.
+    - `along`: `Jδ`.
+    - `delta`: the step `δ`.
+
+    **Returns:** `a/2`, the structure of `delta`; zero where it is not finite (a point lost at `u + hδ`).
+    """
+    curvature = (2 / h) * (moved / h - along)
+    a = solve(curvature)
+    leaves_a, leaves_delta = jax.tree.leaves(a), jax.tree.leaves(delta)
+    a_norm = jnp.sqrt(sum(jnp.sum(x**2) for x in leaves_a))
+    delta_norm = jnp.sqrt(sum(jnp.sum(x**2) for x in leaves_delta))
+    cap = 0.5 * jnp.minimum(1.0, alpha * delta_norm / jnp.maximum(a_norm, tiny(a_norm)))
+    finite = jnp.isfinite(a_norm)
+    return jax.tree.map(lambda x: jnp.where(finite, cap * x, 0.0), a)
 
 
 def _dogleg_step(jacobian, r, size):
