@@ -45,8 +45,9 @@ RIGS = (
 FIT = ("conic", "tilt", "offset", "focal_length")
 NO_TILT = ("conic", "offset", "focal_length")
 FULL = {"rigs": RIGS, "views": (3, 10, 20), "noise": (0.1, 0.5, 2.0), "trials": 30}
-# the check: 30 trials at 0.5 px on the five rigs (four tilted), 10 views
-CRB = {"rigs": RIGS, "views": (10,), "noise": (0.5,), "trials": 30}
+# the check at 0.5 px on the five rigs (four tilted), 10 views: 100 trials, as 30 resolve a ratio
+# only to ±0.26
+CRB = {"rigs": RIGS, "views": (10,), "noise": (0.5,), "trials": 100}
 DEFAULT = {"rigs": RIGS[:1], "views": (6,), "noise": (0.5,), "trials": 8}
 QUICK = {"rigs": RIGS[:1], "views": (6,), "noise": (0.5,), "trials": 3}
 GOAL_SIGMA = 0.5
@@ -110,9 +111,12 @@ def _cell(spec, views, sigma, trials, seed, calibrate, calibrate_no_tilt, ignore
     names = _names(FIT)
     true = _values(truth, names)
     theta, ok = np.asarray(theta), np.asarray(ok)
+    # The spread over every trial is the estimator's; over the successful ones only it would be a selection
+    # (a trial ends `poorly_determined` when its own noise made a parameter look undetermined).
     good = theta[ok] if ok.sum() >= 2 else theta
     crb = np.sqrt(np.diagonal(np.asarray(bound)))
-    spread = good.std(axis=0, ddof=1)
+    spread = theta.std(axis=0, ddof=1)
+    spread_ok = good.std(axis=0, ddof=1)
     row = {
         "mirror": mirror,
         "tilt_deg": float(np.hypot(*tilt_deg)),
@@ -127,10 +131,12 @@ def _cell(spec, views, sigma, trials, seed, calibrate, calibrate_no_tilt, ignore
     }
     for i, n in enumerate(names):
         row[f"{n}_true"] = true[i]
-        row[f"{n}_bias"] = float(good[:, i].mean() - true[i])
+        row[f"{n}_bias"] = float(theta[:, i].mean() - true[i])
+        row[f"{n}_bias_crb"] = float((theta[:, i].mean() - true[i]) / crb[i])
         row[f"{n}_spread"] = float(spread[i])
         row[f"{n}_crb"] = float(crb[i])
         row[f"{n}_ratio"] = float(spread[i] / crb[i])
+        row[f"{n}_ratio_successful"] = float(spread_ok[i] / crb[i])
     if ignore_tilt:
         theta0, rms0, ok0, _ = jax.block_until_ready(calibrate_no_tilt(nominal, pattern, noisy, visible))
         names0 = _names(NO_TILT)
@@ -157,7 +163,7 @@ def main(argv=None):
     p = parser(NAME, __doc__)
     p.add_argument("--trials", type=int, default=None, help="trials per cell")
     p.add_argument(
-        "--crb", action="store_true", help="the bound check only: five rigs, 10 views, 0.5 px, 30 trials"
+        "--crb", action="store_true", help="the bound check only: five rigs, 10 views, 0.5 px, 100 trials"
     )
     args = parse(p, argv)
     size = QUICK if args.quick else FULL if args.full else CRB if args.crb else DEFAULT
@@ -187,8 +193,14 @@ def main(argv=None):
             r["views"],
             "ratios",
             {n: round(r[f"{n}_ratio"], 3) for n in names},
+            "bias/crb",
+            {n: round(r[f"{n}_bias_crb"], 2) for n in names},
             "rms",
             round(r["rms_px"], 3),
+            "successful",
+            round(r["successful"], 2),
+            "steps",
+            round(r["steps"], 1),
         )
     print(f"{summary['seconds']:.1f} s")
     return summary
@@ -243,18 +255,33 @@ def _write_summary(out, rows, goal, names, trials, seconds):
         for r in rows
     ]
     ratios = np.array([[r[f"{n}_ratio"] for n in names] for r in goal])
+    bias = [
+        {"mirror": r["mirror"], "tilt °": r["tilt_deg"], "offset mm": r["offset_mm"]}
+        | {f"{n} bias/crb": r[f"{n}_bias_crb"] for n in names}
+        | {f"{n} ratio (successful)": r[f"{n}_ratio_successful"] for n in names}
+        for r in goal
+    ]
+    half_width = 1.96 / np.sqrt(2 * (trials - 1))
     sections = [
         f"`calibrate_rig` from the nominal rig and no pose, {trials} trials per cell, {seconds:.0f} s in all "
-        "(`--crb`: the five rigs, four tilted, at 10 views, 0.5 px, 30 trials; `--full`: five rigs, 3/10/20 "
-        "views, 0.1/0.5/2 px, 30 trials).",
+        "(`--crb`: the five rigs, four tilted, at 10 views, 0.5 px, 100 trials; `--full`: five rigs, 3/10/20 "
+        "views, 0.1/0.5/2 px, 30 trials). Every trial counts in the spread, whatever its `result`: the "
+        "successful ones alone would be a selection (a trial ends `poorly_determined` where its own noise made "
+        "a parameter look undetermined); `ok` is the share that ended `successful`.",
         "![spread against the bound](rig_calibration_crb.png)",
         f"### Spread over the trials / Cramér–Rao bound at {GOAL_SIGMA} px\n\n" + markdown_table(table),
         f"Ratios at {GOAL_SIGMA} px range {ratios.min():.2f}–{ratios.max():.2f} "
-        f"({np.mean(np.abs(ratios - 1) <= 0.1) * 100:.0f} % within 10 % of the bound). With {trials} trials a "
-        f"ratio's own 95 % half-width is about ±{1.96 / np.sqrt(2 * (trials - 1)):.2f} (a sample standard "
-        "deviation's relative standard error is 1/√(2(N − 1))): the issue's target, within 10 % of the bound "
-        "over 30 trials, is below what 30 trials can resolve (±0.26); resolving ±0.10 needs about 200. The "
-        "ratios are the measured ones, their spread about 1 that of the sampling.",
+        f"({np.mean(np.abs(ratios - 1) <= 0.1) * 100:.0f} % within 10 % of the bound, "
+        f"{np.mean(np.abs(ratios - 1) <= half_width) * 100:.0f} % within ±{half_width:.2f}). With {trials} "
+        f"trials a ratio's own 95 % half-width is about ±{half_width:.2f} (a sample standard deviation's "
+        "relative standard error is 1/√(2(N − 1))): 30 trials resolve ±0.26, 100 ±0.14; ±0.10 needs about "
+        "200.",
+        "### Mean error / bound, and the spread of the successful trials only\n\n"
+        + markdown_table(bias)
+        + f"\n\nA mean error of b bound standard deviations is significant beyond |b| > {1.96 / np.sqrt(trials):.2f} "
+        f"({trials} trials). The maximum-likelihood estimate's bias is of order σ², relative to its spread of "
+        "order σ: where the model is curved (the conic's B and C against the tilt and the poses) it is the "
+        "first departure from the bound.",
         "### The bound's standard deviations (physical units: m, rad)\n\n" + markdown_table(sd),
         "### The cost of ignoring the tilt\n\n"
         + (markdown_table(tilt) if tilt else "(no tilted rig at the goal noise in this run)")
