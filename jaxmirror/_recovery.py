@@ -347,39 +347,86 @@ def _finite_inputs(taus, image_points, scene_points, image_flow, x0, flow_window
 
 
 # The vector fields below split each system into what depends on the image data alone, computed for every
-# RK4 stage at once before the integration (`_stage_coefficients`), and the little that depends on the state,
-# written out component by component and stacked once at the end: XLA then fuses a stage into one loop over
-# the three components, where the vectorised form (stacks, 6×3 products, slices) costs a kernel per
-# operation and per stage, thousands of times per curve. (A state of three separate scalars is worse again:
-# XLA gives each scalar its own fusion, recomputing the shared terms in each.)
+# RK4 stage at once before the integration (`_stage_coefficients`), and the little that depends on the state.
+# Both are written on scalars (tuples of components), so that under `vmap` over the stage times, and in the
+# loop under a caller's `vmap` over curves, every operation is elementwise over a contiguous axis: XLA fuses
+# them into a few loops, where 3×3 products and stacks become a batched dot or a copy per operation. The
+# coefficients reach the loop as one array per number (leading axes `(n - 1, 2 steps + 1)`): a vmapped caller
+# then reads, per step, one contiguous row of every array instead of a strided column.
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _ray_components(m, m_dot, focal):
+    """`camera_ray` on scalars: `(Vr, V̇r)` as triples."""
+    s = jnp.sqrt(m[0] * m[0] + m[1] * m[1] + focal * focal)
+    ray = (m[0] / s, m[1] / s, focal / s)
+    along = (ray[0] * m_dot[0] + ray[1] * m_dot[1]) / s
+    return ray, (m_dot[0] / s - along * ray[0], m_dot[1] / s - along * ray[1], -along * ray[2])
+
+
+def _bisector_direction(x, scene_point, centre):
+    """A positive multiple of `bisector(x, P, c)`, `|c − x| (P − x) + |P − x| (c − x)`: the fields use the
+    normal only in ratios, where its length cancels, so this saves the three divisions of normalising."""
+    to_scene = tuple(p - xi for p, xi in zip(scene_point, x, strict=True))
+    to_centre = tuple(c - xi for c, xi in zip(centre, x, strict=True))
+    scene_distance, centre_distance = safe_sqrt(_dot(to_scene, to_scene)), safe_sqrt(_dot(to_centre, to_centre))
+    return tuple(centre_distance * a + scene_distance * b for a, b in zip(to_scene, to_centre, strict=True))
+
+
+def _ratio(a, b):
+    """`a / b`, and `a` where `b = 0` (a camera ray grazing the mirror): finite, as the diagnostics report it."""
+    return a / jnp.where(b != 0, b, 1.0)
 
 
 def _specular_coefficients(m, m_dot, scene_point, centre, focal):
-    """The state-independent parts of the block-scaled corrected system `M ẋ = b` (see `specular_system`): with
-    `M = [S A ; Nᵀ]` and `b = [S (B x + φ) ; 0]`, `MᵀM = G₀ + N Nᵀ` and `Mᵀb = K x + k`; returns `(G₀, K, k, P)`
-    flattened, 24 numbers."""
-    A, B, phi = paper_system(m, m_dot, centre, focal)
-    _, ray_dot = camera_ray(m, m_dot, focal)
-    scale = jnp.concatenate([jnp.broadcast_to(safe_norm(ray_dot), (3,)), 1.0 / safe_norm(A[3:5])])
-    scaled = A * scale[:, None]
-    gram = scaled.T @ scaled
-    K = scaled.T @ (B * scale[:, None])
-    k = scaled.T @ (phi * scale)
-    return jnp.concatenate([gram.ravel(), K.ravel(), k, scene_point])
+    """The state-independent parts of the corrected system in closed form, 13 numbers `(a, β, b, Vr, P)`.
+
+    The block-scaled rows of `specular_system` without the tangency row are `S A`, whose null vector is `Vr`;
+    its normal equations `G₀ ẋ = K x + k` have `G₀ = ‖Vr‖² e eᵀ + r₄r₄ᵀ + r₅r₅ᵀ` (`e = V̇r/‖V̇r‖`, `r₄, r₅` the
+    unit projection rows) and `K x + k = V̇r (⟨Vr, x⟩ + β) + q (x₃ − c₃)` with `q = ṁ₁r₄/‖(f, 0, −m₁)‖ +
+    ṁ₂r₅/‖(0, f, −m₂)‖`. Its solution orthogonal to `Vr` is `y = a (⟨Vr, x⟩ + β) + b (x₃ − c₃)` with
+    `a, b = (G₀ + Vr Vrᵀ)⁻¹ (V̇r, q)`; adding the tangency row `Nᵀẋ = 0` moves it along the ray, to
+    `ẋ = y − Vr ⟨N, y⟩/⟨N, Vr⟩`, which solves `(G₀ + N Nᵀ) ẋ = K x + k`: the least-squares solution of
+    `specular_velocity`, without a 3×3 solve per stage."""
+    ray, ray_dot = _ray_components(m, m_dot, focal)
+    speed2 = _dot(ray_dot, ray_dot)
+    inv_speed2 = jnp.where(speed2 > 0, 1.0 / jnp.where(speed2 > 0, speed2, 1.0), 0.0)
+    ray2 = _dot(ray, ray)
+    norm4, norm5 = jnp.sqrt(focal * focal + m[0] * m[0]), jnp.sqrt(focal * focal + m[1] * m[1])
+    row4, row5 = (focal / norm4, 0.0, -m[0] / norm4), (0.0, focal / norm5, -m[1] / norm5)
+    q = tuple(m_dot[0] / norm4 * u + m_dot[1] / norm5 * v for u, v in zip(row4, row5, strict=True))
+    c_ray, c_ray_dot = _dot(centre, ray), _dot(centre, ray_dot)
+    # β = ⟨L̇, V̇r⟩/‖V̇r‖² − ⟨Vr, L⟩ with L = c − ⟨c, Vr⟩Vr, written out.
+    beta = (-c_ray_dot * _dot(ray, ray_dot) - c_ray * speed2) * inv_speed2 * ray2 - c_ray * (1 - ray2)
+    h = [
+        [ray2 * ray_dot[i] * ray_dot[j] * inv_speed2 + row4[i] * row4[j] + row5[i] * row5[j] + ray[i] * ray[j]
+         for j in range(3)]
+        for i in range(3)
+    ]
+    # The inverse of the symmetric `G₀ + Vr Vrᵀ` by its adjugate (its eigenvalues are of order one).
+    cross = lambda u, v: (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+    adjugate = (cross(h[1], h[2]), cross(h[2], h[0]), cross(h[0], h[1]))
+    inverse_det = 1 / _dot(h[0], adjugate[0])
+    a = tuple(_dot(row, ray_dot) * inverse_det for row in adjugate)
+    b = tuple(_dot(row, q) * inverse_det for row in adjugate)
+    return (*a, beta, *b, *ray, *scene_point)
 
 
 def _depth_coefficients(m, m_dot, scene_point, centre, focal):
     """`(Vr, V̇r, P)`, 9 numbers: what `depth_velocity` needs besides the depth."""
-    ray, ray_dot = camera_ray(m, m_dot, focal)
-    return jnp.concatenate([ray, ray_dot, scene_point])
+    ray, ray_dot = _ray_components(m, m_dot, focal)
+    return (*ray, *ray_dot, *scene_point)
 
 
 def _paper_coefficients(m, m_dot, scene_point, centre, focal):
     """`(A⁺B, A⁺φ)`, 12 numbers: the paper's step [12] is the linear field `ẋ = A⁺B x + A⁺φ`."""
     del scene_point
-    A, B, phi = paper_system(m, m_dot, centre, focal)
+    A, B, phi = paper_system(jnp.stack(m), jnp.stack(m_dot), centre, focal)
     pinv = jnp.linalg.pinv(A)
-    return jnp.concatenate([(pinv @ B).ravel(), pinv @ phi])
+    return tuple(jnp.concatenate([(pinv @ B).ravel(), pinv @ phi]))
 
 
 _COEFFICIENTS = {
@@ -390,46 +437,25 @@ _COEFFICIENTS = {
 
 
 def _stage_coefficients(method, data, centre, focal, steps):
-    """The coefficients of `method` at every RK4 stage time, `(n - 1, 2 steps + 1, k)`: `rk4`'s `inputs`."""
+    """The coefficients of `method` at every RK4 stage time: a tuple of arrays `(n - 1, 2 steps + 1)`, `rk4`'s
+    `inputs`."""
     m, m_dot, scene_points = data.at_stages(steps)
-    shape = m.shape[:2]
-    flat = lambda a: a.reshape(-1, a.shape[-1])
-    field = jax.vmap(_COEFFICIENTS[method], in_axes=(0, 0, 0, None, None))
-    coefficients = field(flat(m), flat(m_dot), flat(scene_points), centre, focal)
-    return coefficients.reshape(*shape, -1)
-
-
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _unit(a):
-    norm = safe_sqrt(_dot(a, a))
-    inverse = 1 / jnp.where(norm > 0, norm, 1.0)
-    return tuple(ai * inverse for ai in a)
-
-
-def _bisector(x, scene_point, centre):
-    """`bisector` on triples of scalars."""
-    to_scene = _unit(tuple(p - xi for p, xi in zip(scene_point, x, strict=True)))
-    to_centre = _unit(tuple(c - xi for c, xi in zip(centre, x, strict=True)))
-    return _unit(tuple(a + b for a, b in zip(to_scene, to_centre, strict=True)))
+    coefficients = _COEFFICIENTS[method]
+    for _ in range(2):
+        coefficients = jax.vmap(coefficients, in_axes=(0, 0, 0, None, None))
+    split = lambda a: tuple(a[..., k] for k in range(a.shape[-1]))
+    return coefficients(split(m), split(m_dot), split(scene_points), centre, focal)
 
 
 def _specular_field(centre):
     def field(t, x, args):
         u, x = args[1], (x[0], x[1], x[2])
-        gram0, K, k, p = u[0:9], u[9:18], u[18:21], u[21:24]
-        normal = _bisector(x, (p[0], p[1], p[2]), centre)
-        gram = [[gram0[3 * i + j] + normal[i] * normal[j] for j in range(3)] for i in range(3)]
-        rhs = [K[3 * i] * x[0] + K[3 * i + 1] * x[1] + K[3 * i + 2] * x[2] + k[i] for i in range(3)]
-        # The closed-form 3×3 solve of `specular_velocity` (adjugate; the Gram matrix is symmetric).
-        c0, c1, c2 = ([gram[i][j] for i in range(3)] for j in range(3))
-        cross = lambda a, b: (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-        a0, a1, a2 = cross(c1, c2), cross(c2, c0), cross(c0, c1)
-        det = _dot(c0, a0)
-        inverse = 1 / jnp.where(det != 0, det, 1.0)
-        return jnp.stack([_dot(a0, rhs) * inverse, _dot(a1, rhs) * inverse, _dot(a2, rhs) * inverse])
+        a, beta, b, ray, p = u[0:3], u[3], u[4:7], u[7:10], u[10:13]
+        along, height = _dot(ray, x) + beta, x[2] - centre[2]
+        y = tuple(ai * along + bi * height for ai, bi in zip(a, b, strict=True))
+        normal = _bisector_direction(x, p, centre)
+        shift = _ratio(_dot(normal, y), _dot(normal, ray))
+        return jnp.stack([yi - ri * shift for yi, ri in zip(y, ray, strict=True)])
 
     return field
 
@@ -437,13 +463,10 @@ def _specular_field(centre):
 def _depth_field(centre):
     def field(t, depth, args):
         u, depth = args[1], depth[0]
-        ray, ray_dot, p = (u[0], u[1], u[2]), (u[3], u[4], u[5]), (u[6], u[7], u[8])
+        ray, ray_dot, p = u[0:3], u[3:6], u[6:9]
         x = tuple(c + depth * r for c, r in zip(centre, ray, strict=True))
-        normal = _bisector(x, p, centre)
-        cosine = _dot(normal, ray)
-        small = tiny(cosine)
-        safe = jnp.where(jnp.abs(cosine) > small, cosine, small)
-        return (-depth * _dot(normal, ray_dot) / safe)[None]
+        normal = _bisector_direction(x, p, centre)
+        return (-depth * _ratio(_dot(normal, ray_dot), _dot(normal, ray)))[None]
 
     return field
 
@@ -472,7 +495,7 @@ def _integrate(method, data: _Samples, x0_aligned, centre, focal, *, steps, chec
     if method == "depth":
         ray0, _ = camera_ray(data.m[0], data.m_dot[0], focal)
         depth0 = jnp.dot(x0_aligned - centre, ray0)
-        # A state of shape (1,), not (): see the note above `_specular_coefficients`.
+        # A state of shape (1,), not (): the field stacks its result like the other two.
         depths = rk4(field, depth0[None], data.taus, **options)
         rays = jax.vmap(lambda m, md: camera_ray(m, md, focal)[0])(data.m, data.m_dot)
         return centre[None, :] + depths * rays
