@@ -217,18 +217,6 @@ def depth_velocity(
 _METHODS = ("specular", "depth", "paper")
 
 
-def _cubic_weights(nodes: Float[ArrayLike, "4"], t: Float[ArrayLike, ""]) -> Float[Array, "4"]:
-    differences = t - nodes
-    weights = []
-    for j in range(4):
-        w = jnp.ones_like(t)
-        for i in range(4):
-            if i != j:
-                w = w * differences[i] / (nodes[j] - nodes[i])
-        weights.append(w)
-    return jnp.stack(weights)
-
-
 class _Samples(eqx.Module):
     """The curve's data at the samples, read at any τ by local cubic (4-point Lagrange) interpolation."""
 
@@ -237,23 +225,23 @@ class _Samples(eqx.Module):
     m_dot: Float[Array, "n 2"]
     scene_points: Float[Array, "n 3"]
 
-    def at(self, interval, t):
-        """The data at `t`, which lies in `[τ_interval, τ_interval+1]` (no search)."""
-        n = self.taus.shape[0]
-        # The stencil straddles the interval where it can: nodes k-1 .. k+2 for t in [τ_k, τ_k+1].
-        start = jnp.clip(interval - 1, 0, n - 4)
-        index = start + jnp.arange(4)
-        w = _cubic_weights(self.taus[index], t)
-        return w @ self.m[index], w @ self.m_dot[index], w @ self.scene_points[index]
-
     def at_stages(self, steps: int):
         """The data at every RK4 stage time of `steps` equal steps per interval, as `rk4`'s `inputs`: leading
-        axes `(n - 1, 2 * steps + 1)`. Computed all at once, outside the integration loop."""
+        axes `(n - 1, 2 * steps + 1)`. Computed all at once, outside the integration loop, with one gather of
+        each interval's stencil (not one per stage time)."""
         n = self.taus.shape[0]
-        interval = jnp.arange(n - 1)
+        # The stencil straddles the interval where it can: nodes k-1 .. k+2 for t in [τ_k, τ_k+1].
+        index = jnp.clip(jnp.arange(n - 1) - 1, 0, n - 4)[:, None] + jnp.arange(4)[None, :]
         fraction = jnp.arange(2 * steps + 1) / (2 * steps)
         t = self.taus[:-1, None] + (self.taus[1:] - self.taus[:-1])[:, None] * fraction[None, :]
-        return jax.vmap(jax.vmap(self.at, in_axes=(None, 0)))(interval, t)
+        nodes = self.taus[index][:, None, :]
+        weights = [jnp.ones_like(t) for _ in range(4)]
+        for j in range(4):
+            for i in range(4):
+                if i != j:
+                    weights[j] = weights[j] * (t - nodes[..., i]) / (nodes[..., j] - nodes[..., i])
+        interpolate = lambda a: sum(w[..., None] * a[index][:, None, j] for j, w in enumerate(weights))
+        return interpolate(self.m), interpolate(self.m_dot), interpolate(self.scene_points)
 
 
 class RecoveryResult(eqx.Enumeration):
@@ -449,13 +437,16 @@ def _stage_coefficients(method, data, centre, focal, steps):
 
 def _specular_field(centre):
     def field(t, x, args):
-        u, x = args[1], (x[0], x[1], x[2])
-        a, beta, b, ray, p = u[0:3], u[3], u[4:7], u[7:10], u[10:13]
+        u = args[1]
+        a, beta, b, ray, p = jnp.stack(u[0:3]), u[3], jnp.stack(u[4:7]), u[7:10], u[10:13]
         along, height = _dot(ray, x) + beta, x[2] - centre[2]
-        y = tuple(ai * along + bi * height for ai, bi in zip(a, b, strict=True))
-        normal = _bisector_direction(x, p, centre)
-        shift = _ratio(_dot(normal, y), _dot(normal, ray))
-        return jnp.stack([yi - ri * shift for yi, ri in zip(y, ray, strict=True)])
+        # `y` as a vector, for the result, and its components for the one scalar that needs them: XLA fuses
+        # the division and square roots of `shift` into one loop and the update of the state into another,
+        # where components stacked into the result split a stage into a loop per component.
+        y = a * along + b * height
+        normal = _bisector_direction((x[0], x[1], x[2]), p, centre)
+        shift = _ratio(_dot(normal, (y[0], y[1], y[2])), _dot(normal, ray))
+        return y - jnp.stack(ray) * shift
 
     return field
 
