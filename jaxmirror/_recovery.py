@@ -227,20 +227,24 @@ class _Samples(eqx.Module):
 
     def at_stages(self, steps: int):
         """The data at every RK4 stage time of `steps` equal steps per interval, as `rk4`'s `inputs`: leading
-        axes `(n - 1, 2 * steps + 1)`. Computed all at once, outside the integration loop, with one gather of
-        each interval's stencil (not one per stage time)."""
+        axes `(n - 1, 2 * steps + 1)`. Computed all at once, outside the integration loop."""
         n = self.taus.shape[0]
-        # The stencil straddles the interval where it can: nodes k-1 .. k+2 for t in [τ_k, τ_k+1].
-        index = jnp.clip(jnp.arange(n - 1) - 1, 0, n - 4)[:, None] + jnp.arange(4)[None, :]
+
+        def stencil(a, j):
+            # Node j of each interval's stencil, which straddles the interval where it can (nodes k-1 .. k+2
+            # for t in [τ_k, τ_k+1], k-0 .. k+3 at the start, k-2 .. k+1 at the end): slices, not a gather,
+            # which under a caller's `vmap` XLA would lay out batch-inner and transpose in every consumer.
+            return jnp.concatenate([a[j : j + 1], a[j : j + n - 3], a[n - 4 + j : n - 3 + j]])
+
         fraction = jnp.arange(2 * steps + 1) / (2 * steps)
         t = self.taus[:-1, None] + (self.taus[1:] - self.taus[:-1])[:, None] * fraction[None, :]
-        nodes = self.taus[index][:, None, :]
+        nodes = [stencil(self.taus, j)[:, None] for j in range(4)]
         weights = [jnp.ones_like(t) for _ in range(4)]
         for j in range(4):
             for i in range(4):
                 if i != j:
-                    weights[j] = weights[j] * (t - nodes[..., i]) / (nodes[..., j] - nodes[..., i])
-        interpolate = lambda a: sum(w[..., None] * a[index][:, None, j] for j, w in enumerate(weights))
+                    weights[j] = weights[j] * (t - nodes[i]) / (nodes[j] - nodes[i])
+        interpolate = lambda a: sum(w[..., None] * stencil(a, j)[:, None] for j, w in enumerate(weights))
         return interpolate(self.m), interpolate(self.m_dot), interpolate(self.scene_points)
 
 
@@ -412,9 +416,14 @@ def _depth_coefficients(m, m_dot, scene_point, centre, focal):
 def _paper_coefficients(m, m_dot, scene_point, centre, focal):
     """`(A⁺B, A⁺φ)`, 12 numbers: the paper's step [12] is the linear field `ẋ = A⁺B x + A⁺φ`."""
     del scene_point
-    A, B, phi = paper_system(jnp.stack(m), jnp.stack(m_dot), centre, focal)
-    pinv = jnp.linalg.pinv(A)
-    return tuple(jnp.concatenate([(pinv @ B).ravel(), pinv @ phi]))
+
+    def at(m, m_dot):
+        A, B, phi = paper_system(m, m_dot, centre, focal)
+        pinv = jnp.linalg.pinv(A)
+        return jnp.concatenate([(pinv @ B).ravel(), pinv @ phi])
+
+    coefficients = jax.vmap(jax.vmap(at))(jnp.stack(m, axis=-1), jnp.stack(m_dot, axis=-1))
+    return tuple(coefficients[..., k] for k in range(coefficients.shape[-1]))
 
 
 _COEFFICIENTS = {
@@ -428,11 +437,10 @@ def _stage_coefficients(method, data, centre, focal, steps):
     """The coefficients of `method` at every RK4 stage time: a tuple of arrays `(n - 1, 2 steps + 1)`, `rk4`'s
     `inputs`."""
     m, m_dot, scene_points = data.at_stages(steps)
-    coefficients = _COEFFICIENTS[method]
-    for _ in range(2):
-        coefficients = jax.vmap(coefficients, in_axes=(0, 0, 0, None, None))
     split = lambda a: tuple(a[..., k] for k in range(a.shape[-1]))
-    return coefficients(split(m), split(m_dot), split(scene_points), centre, focal)
+    # Called on whole arrays, not vmapped over the stage times: under a caller's `vmap` a vmap inside would
+    # move the batch axes apart, and XLA would transpose every coefficient array back.
+    return _COEFFICIENTS[method](split(m), split(m_dot), split(scene_points), centre, focal)
 
 
 def _specular_field(centre):
