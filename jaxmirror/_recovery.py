@@ -436,7 +436,7 @@ _COEFFICIENTS = {
 def _stage_coefficients(method, data, centre, focal, steps):
     """The coefficients of `method` at every RK4 stage time: a tuple of arrays `(n - 1, 2 steps + 1)`, `rk4`'s
     `inputs`."""
-    m, m_dot, scene_points = data.at_stages(steps)
+    m, m_dot, scene_points = jax.lax.optimization_barrier(data.at_stages(steps))
     split = lambda a: tuple(a[..., k] for k in range(a.shape[-1]))
     # Called on whole arrays, not vmapped over the stage times: under a caller's `vmap` a vmap inside would
     # move the batch axes apart, and XLA would transpose every coefficient array back.
