@@ -504,14 +504,18 @@ def _integrate(method, data: _Samples, x0_aligned, centre, focal, *, steps, chec
 def _singular_values(a: Float[Array, "n k 3"]) -> Float[Array, "n 3"]:
     """The singular values of a batch of `k × 3` matrices, descending, by one-sided Jacobi: column rotations
     that orthogonalise the three columns, whose norms are then the singular values. Elementwise over the
-    batch (XLA fuses it into a few loops), where a batched LAPACK SVD costs a library call per matrix; as
-    accurate as LAPACK (error a few ulps of the largest singular value, so an exact rank deficiency shows as
-    ~1e-16 relative, unlike the eigenvalues of `AᵀA`, ~1e-8)."""
-    columns = [a[:, :, j] for j in range(3)]
+    batch, the column sums written out over the `k` entries (XLA fuses a rotation into three loops, where a
+    sum over a matrix axis is a reduction of its own, and a column per entry a loop per entry); a batched
+    LAPACK SVD costs a library call per matrix. As accurate as LAPACK (error a few ulps of the largest
+    singular value, so an exact rank deficiency shows as ~1e-16 relative, unlike the eigenvalues of `AᵀA`,
+    ~1e-8)."""
+    # Columns as `(k, n)`: each entry a contiguous row over the batch, so the loops vectorise.
+    columns = [a[:, :, j].T for j in range(3)]
+    inner = lambda u, v: sum(u[i] * v[i] for i in range(a.shape[1]))
 
     def rotate(columns, p, q):
         u, v = columns[p], columns[q]
-        alpha, beta, gamma = jnp.sum(u * u, axis=1), jnp.sum(v * v, axis=1), jnp.sum(u * v, axis=1)
+        alpha, beta, gamma = inner(u, u), inner(v, v), inner(u, v)
         # Rotate only where the pair is not yet orthogonal to working precision.
         rotate = jnp.abs(gamma) > 1e-300 + jnp.finfo(a.dtype).eps * jnp.sqrt(alpha * beta)
         zeta = (beta - alpha) / (2 * jnp.where(rotate, gamma, 1.0))
@@ -519,14 +523,15 @@ def _singular_values(a: Float[Array, "n k 3"]) -> Float[Array, "n 3"]:
         c = jnp.where(rotate, 1 / jnp.sqrt(1 + t * t), 1.0)
         s = jnp.where(rotate, c * t, 0.0)
         columns = list(columns)
-        columns[p], columns[q] = c[:, None] * u - s[:, None] * v, s[:, None] * u + c[:, None] * v
+        columns[p], columns[q] = c * u - s * v, s * u + c * v
         return columns
 
-    # Quadratic convergence: six sweeps reach working precision for three columns with room to spare.
-    for _ in range(6):
+    # Quadratic convergence: four sweeps reach working precision for three columns (LAPACK's values to 1.5e-15
+    # of the largest on random, rank-deficient and badly scaled 6×3 matrices; three sweeps leave 1e-7).
+    for _ in range(4):
         for p, q in ((0, 1), (0, 2), (1, 2)):
             columns = rotate(columns, p, q)
-    norms = jnp.stack([safe_norm(c) for c in columns], axis=1)
+    norms = jnp.stack([safe_sqrt(inner(c, c)) for c in columns], axis=1)
     return -jnp.sort(-norms, axis=1)
 
 
