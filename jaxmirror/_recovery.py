@@ -20,6 +20,18 @@ from ._reflection import bisector
 from ._rk4 import rk4
 
 
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _ray_components(m, m_dot, focal):
+    """`camera_ray` on scalars (or arrays of them, elementwise): `(Vr, V̇r)` as triples."""
+    s = jnp.sqrt(m[0] * m[0] + m[1] * m[1] + focal * focal)
+    ray = (m[0] / s, m[1] / s, focal / s)
+    along = (ray[0] * m_dot[0] + ray[1] * m_dot[1]) / s
+    return ray, (m_dot[0] / s - along * ray[0], m_dot[1] / s - along * ray[1], -along * ray[2])
+
+
 def camera_ray(
     m: Float[ArrayLike, "2"], m_dot: Float[ArrayLike, "2"], focal: Float[ArrayLike, ""]
 ) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
@@ -35,12 +47,8 @@ def camera_ray(
 
     `(Vr, Vr_dot)` with `Vr_dot = (I − Vr Vrᵀ)(ṁ1, ṁ2, 0)/s`.
     """
-    v = jnp.stack([m[0], m[1], focal])
-    s = jnp.sqrt(jnp.sum(v * v))
-    ray = v / s
-    v_dot = jnp.stack([m_dot[0], m_dot[1], jnp.zeros_like(focal)])
-    ray_dot = (v_dot - ray * jnp.dot(ray, v_dot)) / s
-    return ray, ray_dot
+    ray, ray_dot = _ray_components(m, m_dot, focal)
+    return jnp.stack(ray), jnp.stack(ray_dot)
 
 
 def paper_system(
@@ -340,23 +348,10 @@ def _finite_inputs(taus, image_points, scene_points, image_flow, x0, flow_window
 
 # The vector fields below split each system into what depends on the image data alone, computed for every
 # RK4 stage at once before the integration (`_stage_coefficients`), and the little that depends on the state.
-# Both are written on scalars (tuples of components), so that under `vmap` over the stage times, and in the
-# loop under a caller's `vmap` over curves, every operation is elementwise over a contiguous axis: XLA fuses
-# them into a few loops, where 3×3 products and stacks become a batched dot or a copy per operation. The
-# coefficients reach the loop as one array per number (leading axes `(n - 1, 2 steps + 1)`): a vmapped caller
-# then reads, per step, one contiguous row of every array instead of a strided column.
-
-
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _ray_components(m, m_dot, focal):
-    """`camera_ray` on scalars: `(Vr, V̇r)` as triples."""
-    s = jnp.sqrt(m[0] * m[0] + m[1] * m[1] + focal * focal)
-    ray = (m[0] / s, m[1] / s, focal / s)
-    along = (ray[0] * m_dot[0] + ray[1] * m_dot[1]) / s
-    return ray, (m_dot[0] / s - along * ray[0], m_dot[1] / s - along * ray[1], -along * ray[2])
+# Both are written on scalars (tuples of components), so that every operation is elementwise, over the stage
+# times before the loop and over a caller's batch inside it: XLA fuses them into a few loops, where 3×3
+# products, stacks and vmapped small matrices become a batched dot, a copy or a transpose per operation.
+# Each coefficient reaches the loop as an array of its own, leading axes `(n - 1, 2 steps + 1)`.
 
 
 def _bisector_direction(x, scene_point, centre):
@@ -364,7 +359,8 @@ def _bisector_direction(x, scene_point, centre):
     normal only in ratios, where its length cancels, so this saves the three divisions of normalising."""
     to_scene = tuple(p - xi for p, xi in zip(scene_point, x, strict=True))
     to_centre = tuple(c - xi for c, xi in zip(centre, x, strict=True))
-    scene_distance, centre_distance = safe_sqrt(_dot(to_scene, to_scene)), safe_sqrt(_dot(to_centre, to_centre))
+    scene_distance = safe_sqrt(_dot(to_scene, to_scene))
+    centre_distance = safe_sqrt(_dot(to_centre, to_centre))
     return tuple(centre_distance * a + scene_distance * b for a, b in zip(to_scene, to_centre, strict=True))
 
 
@@ -393,9 +389,12 @@ def _specular_coefficients(m, m_dot, scene_point, centre, focal):
     c_ray, c_ray_dot = _dot(centre, ray), _dot(centre, ray_dot)
     # β = ⟨L̇, V̇r⟩/‖V̇r‖² − ⟨Vr, L⟩ with L = c − ⟨c, Vr⟩Vr, written out.
     beta = (-c_ray_dot * _dot(ray, ray_dot) - c_ray * speed2) * inv_speed2 * ray2 - c_ray * (1 - ray2)
+    rows = (row4, row5)
     h = [
-        [ray2 * ray_dot[i] * ray_dot[j] * inv_speed2 + row4[i] * row4[j] + row5[i] * row5[j] + ray[i] * ray[j]
-         for j in range(3)]
+        [
+            ray2 * ray_dot[i] * ray_dot[j] * inv_speed2 + sum(r[i] * r[j] for r in rows) + ray[i] * ray[j]
+            for j in range(3)
+        ]
         for i in range(3)
     ]
     # The inverse of the symmetric `G₀ + Vr Vrᵀ` by its adjugate (its eigenvalues are of order one).
@@ -436,6 +435,8 @@ _COEFFICIENTS = {
 def _stage_coefficients(method, data, centre, focal, steps):
     """The coefficients of `method` at every RK4 stage time: a tuple of arrays `(n - 1, 2 steps + 1)`, `rk4`'s
     `inputs`."""
+    # The interpolated data once, in memory: without the barrier XLA recomputes the interpolation inside
+    # each coefficient's loop.
     m, m_dot, scene_points = jax.lax.optimization_barrier(data.at_stages(steps))
     split = lambda a: tuple(a[..., k] for k in range(a.shape[-1]))
     # Called on whole arrays, not vmapped over the stage times: under a caller's `vmap` a vmap inside would
@@ -523,6 +524,7 @@ def _singular_values(a: Float[Array, "n k 3"]) -> Float[Array, "n 3"]:
         c = jnp.where(rotate, 1 / jnp.sqrt(1 + t * t), 1.0)
         s = jnp.where(rotate, c * t, 0.0)
         columns = list(columns)
+        c, s = c[None], s[None]
         columns[p], columns[q] = c * u - s * v, s * u + c * v
         return columns
 
