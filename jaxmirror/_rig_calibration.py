@@ -738,11 +738,12 @@ def calibrate_rig(
         max_steps,
     )
     y0 = split(jnp.where(jnp.all(jnp.isfinite(rays)), rays, flat0))
-    if type(solver) is optx.LevenbergMarquardt and solver.norm is optx.max_norm:
-        u, pose_u, lin, solver_result, reprojection_steps = _levenberg_marquardt(
-            problem, y0, image_points, used, rtol=solver.rtol, atol=solver.atol, max_steps=max_steps
-        )
-    else:
+
+    def reproject(y0, used):
+        if type(solver) is optx.LevenbergMarquardt and solver.norm is optx.max_norm:
+            return _levenberg_marquardt(
+                problem, y0, image_points, used, rtol=solver.rtol, atol=solver.atol, max_steps=max_steps
+            )
         solution = optx.least_squares(
             lambda y, args: _residuals(y[0], y[1], args[0], args[1], args[2]),
             solver,
@@ -752,8 +753,22 @@ def calibrate_rig(
             throw=False,
         )
         u, pose_u = solution.value
-        solver_result, reprojection_steps = solution.result, solution.stats["num_steps"]
         lin = _linearise(*jax.lax.stop_gradient((problem, u, pose_u, image_points)), used)
+        return u, pose_u, lin, solution.result, solution.stats["num_steps"]
+
+    # Two rounds: the points whose rays miss the nominal mirror (the rim's, on a rig tilted by degrees) are
+    # left out of the first; the second starts from its estimate with every observed point seen there. (The
+    # rim carries most of what the data say about the conic: on a 3° / 5 mm ellipsoid the first round uses
+    # 484 of 540 points, and its spread is 1.3–1.8 times the bound of all 540.) One `lax.scan` over the rounds
+    # traces the solve once.
+    def round_(carry, _):
+        y, used = carry
+        u, pose_u, lin, solver_result, steps = reproject(y, used)
+        return ((u, pose_u), visible & lin.ok), (used, u, pose_u, lin, solver_result, steps)
+
+    _, rounds = jax.lax.scan(round_, (y0, used), length=2)
+    used, u, pose_u, lin, solver_result = jax.tree.map(lambda a: a[-1], rounds[:5])
+    reprojection_steps = jnp.sum(rounds[5])
     theta = scaling.to_physical(u)
     rig = _rebuild(theta, start, names)
     estimated_poses = _poses(problem, pose_u)
