@@ -23,7 +23,9 @@ from ._camera import Camera
 from ._conic_fit import FitResult, _camera_rays, _Data, _guess_start
 from ._mirrors import Conic
 from ._misc import CentredFrame, check_points, finite_points, safe_sqrt
-from ._reflection import forward_project
+from ._reflection import _LEVENBERG_MARQUARDT as _PROJECTION_FALLBACK
+from ._reflection import _NEWTON as _PROJECTION_SOLVER
+from ._reflection import _forward_project, _guess_table, _initial_guesses, forward_project
 from ._solvers import levenberg_marquardt as _levenberg_marquardt
 
 _LEVENBERG_MARQUARDT = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
@@ -88,23 +90,35 @@ class _Scaling(eqx.Module):
         return jnp.concatenate([local, (theta[3:] - self.origin[3:]) / self._units()])
 
 
-def _reprojection_of(theta, camera: Camera, conic: Conic, scene_points, names, projection_options):
-    """Predicted pixels (n, 2) and the `Projection` for the physical parameters `theta`."""
+def _reprojection_of(theta, camera: Camera, conic: Conic, scene_points, names, start):
+    """Predicted pixels (n, 2) and the `Projection` for the physical parameters `theta`; `start` is
+    `forward_project`'s guess grid (an int), or its initial guesses (n, 3) for finite scene points."""
     camera, conic = _rebuild(theta, camera, conic, names)
-    projection = forward_project(camera, conic, scene_points, **projection_options)
+    if isinstance(start, int):
+        projection = forward_project(camera, conic, scene_points, grid=start)
+    else:
+        # forward_project with its defaults, without its guess search
+        projection = _forward_project(
+            camera,
+            conic,
+            scene_points,
+            start,
+            solver=_PROJECTION_SOLVER,
+            fallback_solver=_PROJECTION_FALLBACK,
+            max_steps=32,
+            fallback=0.125,
+        )
     return jax.vmap(camera.metric_to_pixel)(projection.image_points), projection
 
 
-def _reprojection(theta, camera: Camera, conic: Conic, scene_points, names, projection_options):
+def _reprojection(theta, camera: Camera, conic: Conic, scene_points, names, start):
     """Predicted pixels (n, 2) and visibility (n,) for the physical parameters `theta`."""
-    predicted, projection = _reprojection_of(theta, camera, conic, scene_points, names, projection_options)
+    predicted, projection = _reprojection_of(theta, camera, conic, scene_points, names, start)
     return predicted, projection.ok
 
 
 @eqx.filter_jit
-def _pixels_and_tangents(
-    theta, tangents, camera: Camera, conic: Conic, scene_points, names, projection_options
-):
+def _pixels_and_tangents(theta, tangents, camera: Camera, conic: Conic, scene_points, names, start):
     """Predicted pixels (n, 2), visibility (n,), mirror points (n, 3) for the physical parameters `theta`,
     and the pixels' derivatives along the columns of `tangents` (p, q), shape (n, 2, q), from one trace.
 
@@ -113,7 +127,7 @@ def _pixels_and_tangents(
     it once (traced and compiled once), not once per use."""
 
     def pixels(t):
-        predicted, projection = _reprojection_of(t, camera, conic, scene_points, names, projection_options)
+        predicted, projection = _reprojection_of(t, camera, conic, scene_points, names, start)
         return predicted, (projection.ok, projection.mirror_points)
 
     push = lambda t: jax.jvp(pixels, (theta,), (t,), has_aux=True)
@@ -123,11 +137,11 @@ def _pixels_and_tangents(
     return predicted, ok, mirror_points, derivatives
 
 
-def _jacobian(theta, camera, conic, scene_points, names, projection_options):
+def _jacobian(theta, camera, conic, scene_points, names, start):
     """J = ∂(pixels)/∂θ, shape (2n, p), with the predicted pixels (n, 2) and visibility (n,) of one trace."""
     eye = jnp.eye(theta.shape[0], dtype=theta.dtype)
     predicted, ok, _, derivatives = _pixels_and_tangents(
-        theta, eye, camera, conic, scene_points, names, projection_options
+        theta, eye, camera, conic, scene_points, names, start
     )
     return derivatives.reshape(-1, theta.shape[0]), predicted, ok
 
@@ -263,7 +277,8 @@ def calibrate_conic(
     - `noise`: the pixel noise's standard deviation, if known: then the inliers' residuals are tested against
       it (χ², `chi2_p_value`) and the covariance uses it.
     - `chi2_level`: a `chi2_p_value` below this gives `FitResult.inconsistent_residuals`.
-    - `grid`: `forward_project`'s initial-guess grid.
+    - `grid`: `forward_project`'s initial-guess grid, searched once on `init`'s mirror (every evaluation
+      starts its Newton solves there).
     - `throw`: raise (as optimistix does) when `result` is not `FitResult.successful`; pass `False` to get the
       `Calibration` with its `result` instead (for example under `vmap`, where one failure raises for all).
 
@@ -285,16 +300,19 @@ def calibrate_conic(
     n, p = image_points.shape[0], len(names)
     if 2 * n < p:
         raise ValueError(f"calibrate_conic: {n} points give {2 * n} residuals for {p} parameters {names}")
-    options = {"grid": grid}
     theta0 = _physical(camera, init, names)
     frame = _start_frame(*jax.lax.stop_gradient((camera, init, image_points, scene_points)))
     scaling = jax.lax.stop_gradient(_Scaling(frame, camera.focal_length, theta0, names))
+    # Every evaluation starts Newton from the guesses of `init`'s grid, searched once here: the solver's
+    # conics are near `init`, and the search (the grid's rays traced to the mirror, then n × grid² scores)
+    # was a third of each evaluation's time.
+    guesses = _initial_guesses(_guess_table(camera, init, grid), scene_points)
 
-    context = jax.lax.stop_gradient((scaling, camera, init, finite))
+    context = jax.lax.stop_gradient((scaling, camera, init, finite, guesses))
 
     def raw(u, observed, scene, context):
-        scaling, camera, init, finite = context
-        predicted, ok = _reprojection(scaling.to_physical(u), camera, init, scene, names, options)
+        scaling, camera, init, finite, guesses = context
+        predicted, ok = _reprojection(scaling.to_physical(u), camera, init, scene, names, guesses)
         # An unseen point has no prediction, a non-finite one was swapped for a stand-in: they drop out of the
         # sum and the result reports them.
         ok = ok & finite
@@ -340,10 +358,10 @@ def calibrate_conic(
             # `raw` and its Jacobian with respect to u (what jacfwd of `raw` computes), through
             # `_pixels_and_tangents` with the tangents of θ (the identity), then dθ/du (constant: θ is affine
             # in u); and, for the statistics at the solution, the pixels, their visibility and ∂(pixels)/∂θ
-            scaling, camera, init, finite = context
+            scaling, camera, init, finite, guesses = context
             eye = jnp.eye(u.shape[0], dtype=u.dtype)
             predicted, visible, _, derivatives = _pixels_and_tangents(
-                scaling.to_physical(u), eye, camera, init, scene, names, options
+                scaling.to_physical(u), eye, camera, init, scene, names, guesses
             )
             ok = visible & finite
             post = lambda q: _robust(loss, loss_scale, jnp.where(ok[:, None], q - observed, 0.0)).reshape(-1)
@@ -377,7 +395,7 @@ def calibrate_conic(
         value, solver_result, num_steps = solution.value, solution.result, solution.stats["num_steps"]
         theta = scaling.to_physical(value)
         jacobian, predicted, visible = _jacobian(
-            *jax.lax.stop_gradient((theta, camera, init, scene_points)), names, options
+            *jax.lax.stop_gradient((theta, camera, init, scene_points)), names, guesses
         )
     # The fit's statistics carry no derivatives: differentiating them would differentiate forward_project
     # twice, which only a user of the estimate's own derivatives (they are exact) would pay for.
@@ -469,7 +487,7 @@ def cramer_rao_bound(
         raise ValueError(f"cramer_rao_bound: `scene_points` must have shape (n, 3), got {scene_points.shape}")
     names = _names(tuple(fit_camera))
     theta = _physical(camera, mirror, names)
-    jacobian, _, _ = _jacobian(theta, camera, mirror, scene_points, names, {"grid": grid})
+    jacobian, _, _ = _jacobian(theta, camera, mirror, scene_points, names, grid)
     inverse, _ = _inverse_normal_matrix(jacobian)
     return jnp.asarray(sigma, dtype=float) ** 2 * inverse
 

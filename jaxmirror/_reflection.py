@@ -459,9 +459,11 @@ def _classify(camera, mirror, x, scene_point, converged):
 
 
 @eqx.filter_jit
-def _forward_project(camera, mirror, scene_points, table, *, solver, fallback_solver, max_steps, fallback):
+def _forward_project(camera, mirror, scene_points, start, *, solver, fallback_solver, max_steps, fallback):
+    """`forward_project` of finite scene points from `start`: a `_GuessTable` to search, or the initial
+    guesses themselves, shape `(n, 3)` (a caller projecting through many nearby mirrors searches once)."""
     n = scene_points.shape[0]
-    guesses = _initial_guesses(table, scene_points)
+    guesses = _initial_guesses(start, scene_points) if isinstance(start, _GuessTable) else start
     x, converged, steps = _search(solver, camera, mirror, scene_points, guesses, max_steps)
     if fallback > 0:
         # Newton diverges from poor starts (reflections grazing the rim); Levenberg–Marquardt is dearer but
