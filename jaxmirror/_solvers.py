@@ -33,8 +33,9 @@ def levenberg_marquardt(
     further evaluation. Returns the solution, an `optx.RESULTS` and the steps taken (and the `aux`).
 
     With `dogleg`, the steps are optimistix's `Dogleg` instead (written out the same way): the Gauss–Newton
-    step by least squares (`jnp.linalg.lstsq`, an SVD: rank-deficient Jacobians give the minimum-norm step,
-    as `lx.SVD`) or the Cauchy step, or their interpolation, within a trust region whose size is relative to
+    step by least squares (`_gauss_newton_step`: the normal equations where J is well conditioned, else
+    `jnp.linalg.lstsq`, an SVD: rank-deficient Jacobians give the minimum-norm step, as `lx.SVD`) or the
+    Cauchy step, or their interpolation, within a trust region whose size is relative to
     the Gauss–Newton step (1 at the start), accepted when the cost falls by at least 1 % of the predicted
     reduction, grown 3.5× above 99 %, shrunk 4× on rejection (`optx.ClassicalTrustRegion`'s constants).
 
@@ -174,6 +175,28 @@ def geodesic_acceleration(solve, moved, along, delta, h=GEODESIC_H, alpha=0.75):
     return jax.tree.map(lambda x: jnp.where(finite, cap * x, 0.0), a)
 
 
+# Below this ratio of the Cholesky factor's smallest to largest diagonal entry (about 1/cond(J)) the normal
+# equations lose the step's digits, and a rank-deficient J needs the minimum-norm step: the SVD's.
+_CHOLESKY_MIN_RATIO = 1e-6
+
+
+def _gauss_newton_step(jacobian, r, grad):
+    """The Gauss–Newton step `−J⁺ r`: by the normal equations (a Cholesky factor of JᵀJ, p³/3 flops after the
+    m p² of the product) where J is well conditioned, else by `jnp.linalg.lstsq` (an SVD: the minimum-norm step
+    of a rank-deficient J, as `lx.SVD`). For a 200-point conic fit (800 × 203) the SVD was 96 ms of each step,
+    the normal equations 9 ms."""
+    factor = jnp.linalg.cholesky(jacobian.T @ jacobian)
+    diagonal = jnp.abs(jnp.diagonal(factor))
+    ratio = jnp.min(diagonal) / jnp.maximum(jnp.max(diagonal), tiny(diagonal))
+    well_conditioned = jnp.all(jnp.isfinite(factor)) & (ratio > _CHOLESKY_MIN_RATIO)
+
+    def normal_equations():
+        y = jax.scipy.linalg.solve_triangular(factor, grad, lower=True)
+        return -jax.scipy.linalg.solve_triangular(factor.T, y, lower=False)
+
+    return jax.lax.cond(well_conditioned, normal_equations, lambda: -jnp.linalg.lstsq(jacobian, r)[0])
+
+
 def _dogleg_step(jacobian, r, size):
     """optimistix's `DoglegDescent` step for the Gauss–Newton model of ½‖r‖² at the trust region `size`
     (relative to the Gauss–Newton step's length), and the model's predicted change of the cost."""
@@ -182,7 +205,7 @@ def _dogleg_step(jacobian, r, size):
     curvature = jnp.sum((jacobian @ grad) ** 2)
     scaling = jnp.where(curvature > eps, jnp.sum(grad**2) / jnp.where(curvature > eps, curvature, 1.0), 0.0)
     cauchy = -scaling * grad
-    newton = -jnp.linalg.lstsq(jacobian, r)[0]
+    newton = _gauss_newton_step(jacobian, r, grad)
     cauchy_norm, newton_norm = jnp.linalg.norm(cauchy), jnp.linalg.norm(newton)
     radius = newton_norm * size
     scaled_cauchy = jnp.where(cauchy_norm > eps, cauchy / jnp.where(cauchy_norm > eps, cauchy_norm, 1.0), 0.0)
