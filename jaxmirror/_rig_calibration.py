@@ -411,11 +411,11 @@ def _normal_equations(lin: _Linearised):
     )
 
 
-def _damped_step(blocks, damping):
-    """The Levenberg–Marquardt step `−(JᵀJ + λ D)⁻¹ Jᵀr` (Marquardt's diagonal D of JᵀJ) by the Schur
-    complement of the block-diagonal pose blocks: k 6 × 6 inverses and one p × p solve instead of a dense
-    (p + 6k)-square one."""
-    u_block, w, v, g_rig, g_pose = blocks
+def _damped_solver(blocks, damping):
+    """`(g_rig, g_pose) ↦ −(JᵀJ + λ D)⁻¹ (g_rig, g_pose)` (Marquardt's diagonal D of JᵀJ) by the Schur
+    complement of the block-diagonal pose blocks: k 6 × 6 inverses and one p × p matrix, formed once for the
+    step `−(JᵀJ + λ D)⁻¹ Jᵀr` and its geodesic acceleration, instead of a dense (p + 6k)-square solve."""
+    u_block, w, v = blocks[:3]
     # a diagonal entry of zero (a view with no point used) is floored, so the damped matrix stays regular
     floor = 1e-12 * jnp.maximum(jnp.max(jnp.diagonal(u_block)), tiny(u_block))
     d_rig = jnp.maximum(jnp.diagonal(u_block), floor)
@@ -423,13 +423,17 @@ def _damped_step(blocks, damping):
     v_damped = v + jax.vmap(jnp.diag)(damping * d_pose + floor)
     v_inverse = jnp.linalg.inv(v_damped)
     schur = u_block + jnp.diag(damping * d_rig + floor) - jnp.einsum("kpi,kij,kqj->pq", w, v_inverse, w)
-    rhs = g_rig - jnp.einsum("kpi,kij,kj->p", w, v_inverse, g_pose)
-    du = -jnp.linalg.solve(schur, rhs)
-    dpose = -jnp.einsum("kij,kj->ki", v_inverse, g_pose + jnp.einsum("kpj,p->kj", w, du))
-    return du, dpose
+
+    def solve(g_rig, g_pose):
+        rhs = g_rig - jnp.einsum("kpi,kij,kj->p", w, v_inverse, g_pose)
+        du = -jnp.linalg.solve(schur, rhs)
+        dpose = -jnp.einsum("kij,kj->ki", v_inverse, g_pose + jnp.einsum("kpj,p->kj", w, du))
+        return du, dpose
+
+    return solve
 
 
-def _geodesic_acceleration(problem, blocks, damping, lin: _Linearised, y, step, observed):
+def _geodesic_acceleration(problem, damped_solve, lin: _Linearised, y, step, observed):
     """`geodesic_acceleration` of the blocked step `(du, dpose)` at `y`, over the points used at `y`; zero
     where one of them is not seen at `y + hδ`."""
     (u, pose_u), (du, dpose) = y, step
@@ -447,9 +451,7 @@ def _geodesic_acceleration(problem, blocks, damping, lin: _Linearised, y, step, 
 
     def solve(curvature):
         c = curvature.reshape(k, 2 * n)
-        return _damped_step(
-            blocks[:3] + (jnp.einsum("kmp,km->p", jg, c), jnp.einsum("kmj,km->kj", jv, c)), damping
-        )
+        return damped_solve(jnp.einsum("kmp,km->p", jg, c), jnp.einsum("kmj,km->kj", jv, c))
 
     a_rig, a_pose = geodesic_acceleration(solve, moved, along, (du, dpose))
     seen = jnp.all(ok | ~lin.used)
@@ -459,7 +461,7 @@ def _geodesic_acceleration(problem, blocks, damping, lin: _Linearised, y, step, 
 def _levenberg_marquardt(problem: _Problem, y0, observed, used, *, rtol, atol, max_steps):
     """Levenberg–Marquardt on the reprojection residuals, written out with the block structure: each step
     linearises once (`_linearise`: one forward-mode pass of one projection of every point) and solves the
-    damped normal equations by the Schur complement of the pose blocks (`_damped_step`). The loop body holds
+    damped normal equations by the Schur complement of the pose blocks (`_damped_solver`). The loop body holds
     the only projection of the solve: a step evaluates the trial point, accepts it (and its linearisation)
     if it lowers the cost without losing a point, and proposes the next trial from the accepted one, so the
     projection is compiled once. Each step carries Transtrum and Sethna's geodesic acceleration (2012,
@@ -508,9 +510,10 @@ def _levenberg_marquardt(problem: _Problem, y0, observed, used, *, rtol, atol, m
                 first, damping, jnp.where(better, jnp.maximum(damping / 3, 1e-12), damping * 4)
             )
             cost_accepted = jnp.where(better, cost, cost_accepted)
-            du, dpose = _damped_step(blocks, damping)
+            damped_solve = _damped_solver(blocks, damping)
+            du, dpose = damped_solve(*blocks[3:])
             delta = flatten(du, dpose) + _geodesic_acceleration(
-                problem, blocks, damping, lin_accepted, split(accepted), (du, dpose), observed
+                problem, damped_solve, lin_accepted, split(accepted), (du, dpose), observed
             )
             return (
                 accepted + delta,
