@@ -178,18 +178,39 @@ def _pixels(problem: _Problem, u: Float[Array, " p"], scene: Float[Array, "m 3"]
     return projection.pixels, projection.ok
 
 
-class _Linearised(eqx.Module):
-    """The residuals and their blocked Jacobian at one point: rig columns (m, 2, p), pose columns
-    (k, n, 2, 6), and the mask of the points that count."""
+def _reprojection(problem: _Problem, u, scene: Float[Array, "m 3"], observed: Float[Array, "k n 2"]):
+    """The reprojection residuals of the scene points (predicted minus observed pixels, `(m, 2)`), and where
+    the points are seen."""
+    pixels, ok = _pixels(problem, u, scene)
+    return pixels - observed.reshape(-1, 2), ok
 
-    residuals: Float[Array, "k n 2"]
-    rig_jacobian: Float[Array, "k n 2 p"]
-    pose_jacobian: Float[Array, "k n 2 6"]
+
+def _ray_distances(problem: _Problem, u, scene: Float[Array, "m 3"], observed: Float[Array, "k n 2"]):
+    """The point-to-ray offsets of the scene points (units of ℓ, `(m, 3)`) from the rays of the observed pixels
+    traced back through the rig of the unknowns, and where the camera rays meet the mirror: the reprojection
+    problem's cheap cousin, with no forward projection to solve."""
+    rig = _rebuild(problem.scaling.to_physical(u), problem.rig, problem.scaling.names)
+    x, d, hit = _traced_rays(rig, observed)
+    x, d = x.reshape(-1, 3), d.reshape(-1, 3)
+    offset = scene - x
+    perpendicular = offset - jnp.sum(offset * d, -1, keepdims=True) * d
+    return perpendicular / problem.scaling.length, hit.reshape(-1)
+
+
+class _Linearised(eqx.Module):
+    """The residuals (c per point: 2 pixels, or 3 ray offsets) and their blocked Jacobian at one point: rig
+    columns (k, n, c, p), pose columns (k, n, c, 6), and the mask of the points that count."""
+
+    residuals: Float[Array, "k n c"]
+    rig_jacobian: Float[Array, "k n c p"]
+    pose_jacobian: Float[Array, "k n c 6"]
     used: Bool[Array, "k n"]
     ok: Bool[Array, "k n"]
 
 
-def _linearise(problem: _Problem, u, pose_u, observed, visible) -> _Linearised:
+def _linearise(problem: _Problem, u, pose_u, observed, visible, measure=_reprojection) -> _Linearised:
+    """The residuals `measure(problem, u, scene, observed)` (`_reprojection` or `_ray_distances`) of every
+    point and their blocked Jacobian, by one forward-mode pass of `p + 3` tangents."""
     k, n = visible.shape
     p = u.shape[0]
     view = jax.vmap(lambda r, t, v: _view(problem, r, t, v))
@@ -203,17 +224,18 @@ def _linearise(problem: _Problem, u, pose_u, observed, visible) -> _Linearised:
     scene_tangents = jnp.concatenate([jnp.zeros((p, 3)), jnp.eye(3)])[:, None, :] * jnp.ones((1, k * n, 1))
 
     def jvp(du, dscene):
-        (pixels, ok), (dpixels, _) = jax.jvp(lambda a, b: _pixels(problem, a, b), (u, flat), (du, dscene))
-        return pixels, ok, dpixels
+        evaluate = lambda a, b: measure(problem, a, b, observed)
+        (values, ok), (derivatives, _) = jax.jvp(evaluate, (u, flat), (du, dscene))
+        return values, ok, derivatives
 
-    pixels, ok, derivatives = jax.vmap(jvp, out_axes=(None, None, 0))(rig_tangents, scene_tangents)
-    pixels, ok = pixels.reshape(k, n, 2), ok.reshape(k, n)
-    derivatives = jnp.moveaxis(derivatives, 0, -1).reshape(k, n, 2, p + 3)
+    values, ok, derivatives = jax.vmap(jvp, out_axes=(None, None, 0))(rig_tangents, scene_tangents)
+    values, ok = values.reshape(k, n, -1), ok.reshape(k, n)
+    derivatives = jnp.moveaxis(derivatives, 0, -1).reshape(k, n, values.shape[-1], p + 3)
     used = visible & ok
     mask = used[:, :, None, None]
     rig_jacobian = jnp.where(mask, derivatives[..., :p], 0.0)
     pose_jacobian = jnp.where(mask, derivatives[..., p:] @ scene_of_pose, 0.0)
-    residuals = jnp.where(used[:, :, None], pixels - observed, 0.0)
+    residuals = jnp.where(used[:, :, None], values, 0.0)
     return _Linearised(residuals, rig_jacobian, pose_jacobian, used, ok)
 
 
@@ -221,9 +243,9 @@ def _linearise(problem: _Problem, u, pose_u, observed, visible) -> _Linearised:
 def _residuals(u, pose_u, observed, visible, problem):
     scene = jax.vmap(lambda r, t, v: _view(problem, r, t, v))(problem.rotations, problem.translations, pose_u)
     k, n = visible.shape
-    pixels, ok = _pixels(problem, u, scene.reshape(k * n, 3))
+    residuals, ok = _reprojection(problem, u, scene.reshape(k * n, 3), observed)
     used = (visible & ok.reshape(k, n))[:, :, None]
-    return jnp.where(used, pixels.reshape(k, n, 2) - observed, 0.0).reshape(-1)
+    return jnp.where(used, residuals.reshape(k, n, 2), 0.0).reshape(-1)
 
 
 def _residuals_jvp(primals, tangents):
@@ -382,26 +404,22 @@ def _check_inputs(pattern, image_points, visible, name):
 
 
 def _ray_space_residuals(y, args):
-    """Point-to-ray distances (units of ℓ) of every used point, each pixel traced back through the rig of
-    the unknowns: the reprojection problem's cheap cousin, with no forward projection to solve."""
+    """`_ray_distances` of every used point, flat (for the solvers other than the written-out one)."""
     u, pose_u = y
     problem, observed, used = args
-    rig = _rebuild(problem.scaling.to_physical(u), problem.rig, problem.scaling.names)
-    x, d, hit = _traced_rays(rig, observed)
     scene = jax.vmap(lambda r, t, v: _view(problem, r, t, v))(problem.rotations, problem.translations, pose_u)
-    offset = scene - x
-    perpendicular = offset - jnp.sum(offset * d, -1, keepdims=True) * d
-    keep = (used & hit)[..., None]
-    return jnp.where(keep, perpendicular / problem.scaling.length, 0.0).reshape(-1)
+    offsets, hit = _ray_distances(problem, u, scene.reshape(-1, 3), observed)
+    keep = (used & hit.reshape(used.shape))[..., None]
+    return jnp.where(keep, offsets.reshape(*used.shape, 3), 0.0).reshape(-1)
 
 
 def _normal_equations(lin: _Linearised):
     """The blocks of JᵀJ and Jᵀr: the rig block U (p, p), the couplings W (k, p, 6), the pose blocks
     V (k, 6, 6), and the gradients (p,) and (k, 6)."""
-    k, n, _, p = lin.rig_jacobian.shape
-    jg = lin.rig_jacobian.reshape(k, 2 * n, p)
-    jv = lin.pose_jacobian.reshape(k, 2 * n, 6)
-    r = lin.residuals.reshape(k, 2 * n)
+    k, n, c, p = lin.rig_jacobian.shape
+    jg = lin.rig_jacobian.reshape(k, c * n, p)
+    jv = lin.pose_jacobian.reshape(k, c * n, 6)
+    r = lin.residuals.reshape(k, c * n)
     return (
         jnp.einsum("kmp,kmq->pq", jg, jg),
         jnp.einsum("kmp,kmj->kpj", jg, jv),
@@ -433,7 +451,7 @@ def _damped_solver(blocks, damping):
     return solve
 
 
-def _geodesic_acceleration(problem, damped_solve, lin: _Linearised, y, step, observed):
+def _geodesic_acceleration(problem, measure, damped_solve, lin: _Linearised, y, step, observed):
     """`geodesic_acceleration` of the blocked step `(du, dpose)` at `y`, over the points used at `y`; zero
     where one of them is not seen at `y + hδ`."""
     (u, pose_u), (du, dpose) = y, step
@@ -442,15 +460,16 @@ def _geodesic_acceleration(problem, damped_solve, lin: _Linearised, y, step, obs
     scene = jax.vmap(lambda r, t, v: _view(problem, r, t, v))(
         problem.rotations, problem.translations, pose_u + h * dpose
     )
-    pixels, ok = _pixels(problem, u + h * du, scene.reshape(k * n, 3))
-    pixels, ok = pixels.reshape(k, n, 2), ok.reshape(k, n)
-    moved = jnp.where(lin.used[:, :, None], pixels - observed - lin.residuals, 0.0)
+    values, ok = measure(problem, u + h * du, scene.reshape(k * n, 3), observed)
+    values, ok = values.reshape(lin.residuals.shape), ok.reshape(k, n)
+    moved = jnp.where(lin.used[:, :, None], values - lin.residuals, 0.0)
     along = lin.rig_jacobian @ du + jnp.einsum("knij,kj->kni", lin.pose_jacobian, dpose)
-    jg = lin.rig_jacobian.reshape(k, 2 * n, -1)
-    jv = lin.pose_jacobian.reshape(k, 2 * n, 6)
+    rows = lin.residuals[0].size
+    jg = lin.rig_jacobian.reshape(k, rows, -1)
+    jv = lin.pose_jacobian.reshape(k, rows, 6)
 
     def solve(curvature):
-        c = curvature.reshape(k, 2 * n)
+        c = curvature.reshape(k, rows)
         return damped_solve(jnp.einsum("kmp,km->p", jg, c), jnp.einsum("kmj,km->kj", jv, c))
 
     a_rig, a_pose = geodesic_acceleration(solve, moved, along, (du, dpose))
@@ -458,7 +477,9 @@ def _geodesic_acceleration(problem, damped_solve, lin: _Linearised, y, step, obs
     return jnp.where(seen, jnp.concatenate([a_rig, a_pose.reshape(-1)]), 0.0)
 
 
-def _levenberg_marquardt(problem: _Problem, y0, observed, used, *, rtol, atol, max_steps):
+def _levenberg_marquardt(
+    problem: _Problem, y0, observed, used, *, rtol, atol, max_steps, measure=_reprojection
+):
     """Levenberg–Marquardt on the reprojection residuals, written out with the block structure: each step
     linearises once (`_linearise`: one forward-mode pass of one projection of every point) and solves the
     damped normal equations by the Schur complement of the pose blocks (`_damped_solver`). The loop body holds
@@ -486,7 +507,7 @@ def _levenberg_marquardt(problem: _Problem, y0, observed, used, *, rtol, atol, m
 
     def solve(observed):
         observed = jax.lax.stop_gradient(observed)
-        lin0 = jax.eval_shape(_linearise, problem, *y0, observed, used)
+        lin0 = jax.eval_shape(lambda *a: _linearise(*a, measure), problem, *y0, observed, used)
         zeros = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), lin0)
         blocks0 = jax.tree.map(
             lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(_normal_equations, zeros)
@@ -494,7 +515,7 @@ def _levenberg_marquardt(problem: _Problem, y0, observed, used, *, rtol, atol, m
 
         def step(state):
             trial, accepted, lin_accepted, blocks, cost_accepted, delta, damping, count, _ = state
-            lin = _linearise(problem, *split(trial), observed, used)
+            lin = _linearise(problem, *split(trial), observed, used, measure)
             cost = 0.5 * jnp.sum(lin.residuals**2)
             keeps_points = jnp.all(lin.used | ~lin_accepted.used)
             better = jnp.isfinite(cost) & (cost <= cost_accepted) & keeps_points
@@ -513,7 +534,7 @@ def _levenberg_marquardt(problem: _Problem, y0, observed, used, *, rtol, atol, m
             damped_solve = _damped_solver(blocks, damping)
             du, dpose = damped_solve(*blocks[3:])
             delta = flatten(du, dpose) + _geodesic_acceleration(
-                problem, damped_solve, lin_accepted, split(accepted), (du, dpose), observed
+                problem, measure, damped_solve, lin_accepted, split(accepted), (du, dpose), observed
             )
             return (
                 accepted + delta,
@@ -551,7 +572,7 @@ def _levenberg_marquardt(problem: _Problem, y0, observed, used, *, rtol, atol, m
         # Jᵀr from the blocked linearisation (traced once more, where a jax.grad through `_residuals` would
         # trace its derivative rule, linearise and transpose it: seconds of tracing for nothing, as the rule
         # is only needed when the solution is differentiated)
-        lin = _linearise(problem, *split(y), observed, used)
+        lin = _linearise(problem, *split(y), observed, used, measure)
         _, _, _, g_rig, g_pose = _normal_equations(lin)
         return flatten(g_rig, g_pose)
 
@@ -612,6 +633,39 @@ class RigCalibration(eqx.Module):
     num_steps: Int[Array, ""]
 
 
+def _blocked_singular_values(
+    rig_jacobian: Float[Array, "k m p"], pose_jacobian: Float[Array, "k m 6"]
+) -> Float[Array, " q"]:
+    """The singular values of the whole J, `(k m, p + 6 k)` with view `i`'s pose columns nonzero only in its own
+    rows, by a blocked QR (J = Q R, so R's singular values are J's): each view's rows `[V_i G_i]` reduce to a
+    `(6 + p)`-square triangle `[[A_i, B_i], [0, C_i]]`, the stacked `C_i` to one `p`-square `R_c`, and the SVD is
+    of the `(p + 6 k)`-square `[[diag(A), B], [0, R_c]]`. A dense SVD of J itself took 15–70 ms on 2 cores
+    (1080 × 68, LAPACK's threads contending), most of `calibrate_rig`'s statistics.
+
+    **Arguments:**
+
+    - `rig_jacobian`: each view's rig columns `G_i`.
+    - `pose_jacobian`: each view's pose columns `V_i`.
+
+    **Returns:** the `p + 6 k` singular values, largest first.
+    """
+    k, m, p = rig_jacobian.shape
+    blocks = jnp.concatenate([pose_jacobian, rig_jacobian], -1)
+    # zero rows change no singular value and give every view a square triangle
+    blocks = jnp.pad(blocks, ((0, 0), (0, max(0, 6 + p - m)), (0, 0)))
+    triangles = jnp.linalg.qr(blocks, mode="r")[:, : 6 + p]
+    rest = jnp.linalg.qr(triangles[:, 6:, 6:].reshape(k * p, p), mode="r")[:p]
+    pose_rows = jnp.concatenate(
+        [
+            (triangles[:, :6, None, :6] * jnp.eye(k)[:, None, :, None]).reshape(6 * k, 6 * k),
+            triangles[:, :6, 6:].reshape(6 * k, p),
+        ],
+        1,
+    )
+    reduced = jnp.concatenate([pose_rows, jnp.concatenate([jnp.zeros((p, 6 * k)), rest], 1)])
+    return jnp.linalg.svd(reduced, compute_uv=False)
+
+
 def _blocked_inverse(lin: _Linearised):
     """(JᵀJ)⁻¹'s rig block (the inverse Schur complement over the poses) and the diagonals of its pose blocks,
     in the solver's units; and the condition number of J."""
@@ -626,11 +680,7 @@ def _blocked_inverse(lin: _Linearised):
     schur_inverse = jnp.linalg.inv(schur)
     coupling = jnp.einsum("kij,kpj->kip", v_inverse, w_blocks)  # V⁻¹ Wᵀ
     pose_inverse = v_inverse + jnp.einsum("kip,pq,kjq->kij", coupling, schur_inverse, coupling)
-    # the condition number of the whole J (dense: k blocks of columns)
-    full = jnp.concatenate(
-        [jg.reshape(-1, p), (jv[:, :, None, :] * jnp.eye(k)[:, None, :, None]).reshape(k * 2 * n, 6 * k)], 1
-    )
-    s = jnp.linalg.svd(full, compute_uv=False)
+    s = _blocked_singular_values(jg, jv)
     condition = jnp.where(s[-1] > 0, s[0] / jnp.where(s[-1] > 0, s[-1], 1.0), jnp.inf)
     finite = jnp.all(jnp.isfinite(schur_inverse)) & jnp.all(jnp.isfinite(pose_inverse))
     condition = jnp.where(finite, condition, jnp.inf)
@@ -733,13 +783,28 @@ def calibrate_rig(
     # two turns the reflected rays by tens of degrees, and so the central start's poses.
     flat0 = jnp.concatenate([y0[0], y0[1].reshape(-1)])
     split = lambda y: (y[:p], y[p:].reshape(k, 6))
-    rays, ray_steps = _least_squares(
-        lambda y, *args: _ray_space_residuals(split(y), args),
-        solver,
-        flat0,
-        jax.lax.stop_gradient((problem, image_points, used)),
-        max_steps,
-    )
+    if type(solver) is optx.LevenbergMarquardt and solver.norm is optx.max_norm:
+        # the blocked loop of the reprojection stage, on the ray offsets: p + 3 tangents a step, where the
+        # dense loop's `jacfwd` took p + 6k and its solve was (p + 6k)-square
+        u, pose_u, _, _, ray_steps = _levenberg_marquardt(
+            problem,
+            y0,
+            image_points,
+            used,
+            rtol=solver.rtol,
+            atol=solver.atol,
+            max_steps=max_steps,
+            measure=_ray_distances,
+        )
+        rays = jnp.concatenate([u, pose_u.reshape(-1)])
+    else:
+        rays, ray_steps = _least_squares(
+            lambda y, *args: _ray_space_residuals(split(y), args),
+            solver,
+            flat0,
+            jax.lax.stop_gradient((problem, image_points, used)),
+            max_steps,
+        )
     y0 = split(jnp.where(jnp.all(jnp.isfinite(rays)), rays, flat0))
 
     def reproject(y0, used):

@@ -9,9 +9,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.linalg import block_diag
 
 import jaxmirror as jm
 from jaxmirror import rigs
+from jaxmirror._rig_calibration import _blocked_singular_values
 
 
 def _ring(radius, height, n=10, centre=(0.0, 0.0)):
@@ -347,3 +349,18 @@ def test_calibrate_rig_spread_against_the_bound():
     np.testing.assert_allclose(spread / crb, 1.0, atol=tolerance, err_msg=str(fit.names))
     # the covariance at each estimate, from its own residuals, estimates the same standard deviations
     np.testing.assert_allclose(np.mean(np.asarray(sds), axis=0), crb, rtol=0.1)
+
+
+@pytest.mark.parametrize("views, rows, p", [(10, 108, 8), (3, 4, 8), (2, 20, 3)])
+def test_blocked_singular_values_match_the_dense_svd(views, rows, p):
+    """The condition number's blocked QR gives the dense J's singular values (numpy's SVD of the assembled J),
+    also where J has fewer rows than columns (the surplus values zero)."""
+    rng = np.random.default_rng(views + rows)
+    rig_jacobian = rng.normal(size=(views, rows, p))
+    pose_jacobian = rng.normal(size=(views, rows, 6)) * np.exp(3 * rng.normal(size=6))
+    dense = np.concatenate([rig_jacobian.reshape(-1, p), block_diag(*pose_jacobian)], axis=1)
+    expected = np.linalg.svd(dense, compute_uv=False)
+    values = np.asarray(_blocked_singular_values(jnp.asarray(rig_jacobian), jnp.asarray(pose_jacobian)))
+    assert values.shape == (p + 6 * views,)
+    np.testing.assert_allclose(values[: expected.size], expected, rtol=1e-12, atol=1e-13 * expected[0])
+    np.testing.assert_allclose(values[expected.size :], 0.0, atol=1e-13 * expected[0])
