@@ -22,18 +22,21 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from ._camera import Camera
 from ._conic_fit import FitResult, _camera_rays, _Data, _guess_start
 from ._mirrors import Conic
-from ._misc import CentredFrame, check_points, finite_points, safe_sqrt
+from ._misc import (
+    LOSSES,
+    OUTLIER_SCALES,
+    CentredFrame,
+    check_points,
+    finite_points,
+    robust_residuals,
+    safe_sqrt,
+)
 from ._reflection import _LEVENBERG_MARQUARDT as _PROJECTION_FALLBACK
 from ._reflection import _NEWTON as _PROJECTION_SOLVER
 from ._reflection import _forward_project, _guess_table, _initial_guesses, forward_project
 from ._solvers import levenberg_marquardt as _levenberg_marquardt
 
 _LEVENBERG_MARQUARDT = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
-_LOSSES = ("squared", "huber", "cauchy")
-# With a robust loss, a seen point whose residual exceeds this many `loss_scale`s is an outlier.
-_OUTLIER_SCALES = 3.0
-# Below this s = ‖r‖²/δ², the Cauchy factor √(log(1 + s)/s) is its series 1 − s/4 (no 0/0, exact to 1e-16).
-_CAUCHY_SERIES = 1e-8
 # Singular values of J below this fraction of the largest count as zero in (JᵀJ)⁻¹.
 _SINGULAR_RTOL = 1e-15
 _CAMERA_PARAMETERS = {"centre": ("c1", "c2", "c3"), "focal_length": ("f",)}
@@ -155,21 +158,6 @@ def _start_frame(camera: Camera, init: Conic, image_points, scene_points) -> Cen
     return jax.tree.map(lambda a: a[0], start.frame)
 
 
-def _robust(loss: str, scale, r: Float[Array, "n 2"]) -> Float[Array, "n 2"]:
-    """Per-point residuals rescaled so that their sum of squares is the robust cost: `r √(ρ(s)/s)`,
-    `s = ‖r‖²/δ²`, with ρ(s) = s (squared), 2√s − 1 beyond s = 1 (Huber), log(1 + s) (Cauchy)."""
-    if loss == "squared":
-        return r
-    s = jnp.sum(r * r, axis=1) / scale**2
-    small = s <= _CAUCHY_SERIES if loss == "cauchy" else s <= 1.0
-    t = jnp.where(small, 1.0, s)  # the second `where`'s safe argument
-    if loss == "huber":
-        factor = jnp.sqrt((2 * jnp.sqrt(t) - 1) / t)
-    else:
-        factor = jnp.sqrt(jnp.log1p(t) / t)
-    return r * jnp.where(small, 1.0 if loss == "huber" else 1.0 - s / 4, factor)[:, None]
-
-
 def _inverse_normal_matrix(jacobian: Float[ArrayLike, "m p"]) -> tuple[Float[Array, "p p"], Float[Array, ""]]:
     """(JᵀJ)⁻¹ by the SVD of J (infinite where J has no rank), and J's condition number."""
     _, s, vt = jnp.linalg.svd(jacobian, full_matrices=False)
@@ -289,8 +277,8 @@ def calibrate_conic(
     image_points, scene_points = check_points(image_points, scene_points, 1, "calibrate_conic")
     if not isinstance(init, Conic):
         raise ValueError(f"calibrate_conic: `init` must be a Conic, got {type(init).__name__}")
-    if loss not in _LOSSES:
-        raise ValueError(f"calibrate_conic: `loss` must be one of {_LOSSES}, got {loss!r}")
+    if loss not in LOSSES:
+        raise ValueError(f"calibrate_conic: `loss` must be one of {LOSSES}, got {loss!r}")
     if not loss_scale > 0:
         raise ValueError(f"calibrate_conic: `loss_scale` must be positive, got {loss_scale}")
     if noise is not None and not noise > 0:
@@ -317,7 +305,7 @@ def calibrate_conic(
         # sum and the result reports them.
         ok = ok & finite
         r = jnp.where(ok[:, None], predicted - observed, 0.0)
-        return _robust(loss, loss_scale, r).reshape(-1), (ok, r)
+        return robust_residuals(loss, loss_scale, r).reshape(-1), (ok, r)
 
     # optimistix linearises the residuals (jax.linearize), and partial evaluation through forward_project's
     # implicit solve trips a lineax non-finite check; Jacobian-vector products built from jacfwd do not.
@@ -344,7 +332,9 @@ def calibrate_conic(
         if not isinstance(d_observed, SymbolicZero):
             # the residuals depend on the observations through r = predicted − observed only
             d_r = -jnp.where(ok[:, None], d_observed, 0.0)
-            tangent = tangent + jax.jvp(lambda r: _robust(loss, loss_scale, r), (r,), (d_r,))[1].reshape(-1)
+            tangent = tangent + jax.jvp(lambda r: robust_residuals(loss, loss_scale, r), (r,), (d_r,))[
+                1
+            ].reshape(-1)
         return out, tangent
 
     reprojection_residuals.defjvp(reprojection_jvp, symbolic_zeros=True)
@@ -364,7 +354,9 @@ def calibrate_conic(
                 scaling.to_physical(u), eye, camera, init, scene, names, guesses
             )
             ok = visible & finite
-            post = lambda q: _robust(loss, loss_scale, jnp.where(ok[:, None], q - observed, 0.0)).reshape(-1)
+            post = lambda q: robust_residuals(
+                loss, loss_scale, jnp.where(ok[:, None], q - observed, 0.0)
+            ).reshape(-1)
             push = lambda d: jax.jvp(post, (predicted,), (d,))
             to_u = derivatives @ jax.jacfwd(scaling.to_physical)(u)
             r, jacobian = jax.vmap(push, in_axes=-1, out_axes=(None, -1))(to_u)
@@ -404,7 +396,7 @@ def calibrate_conic(
     r = jnp.where(visible[:, None], predicted - jax.lax.stop_gradient(image_points), 0.0)
     inliers = visible & finite
     if loss != "squared":
-        inliers = inliers & (jnp.sum(r * r, axis=1) <= (_OUTLIER_SCALES * loss_scale) ** 2)
+        inliers = inliers & (jnp.sum(r * r, axis=1) <= (OUTLIER_SCALES * loss_scale) ** 2)
     r = jnp.where(inliers[:, None], r, 0.0)
     rows = jnp.repeat(inliers, 2)
     covariance, condition = _inverse_normal_matrix(jnp.where(rows[:, None], jacobian, 0.0))

@@ -1,4 +1,5 @@
-"""The package's shared helpers: array conversion and checks, guarded norms and roots, the centred conic frame.
+"""The package's shared helpers: array conversion and checks, guarded norms and roots, the centred conic frame,
+the robust losses of the calibrations.
 
 Everything here sits below every other module of jaxmirror (it imports none of them).
 """
@@ -162,3 +163,25 @@ def finite_points(image_points: Array, scene_points: Array) -> tuple[Array, Arra
         return jnp.where(finite[:, None], x, stand_in[None, :])
 
     return swap(image_points), swap(scene_points), finite
+
+
+LOSSES = ("squared", "huber", "cauchy")
+# With a robust loss, a seen point whose residual exceeds this many `loss_scale`s is an outlier.
+OUTLIER_SCALES = 3.0
+# Below this s = ‖r‖²/δ², the Cauchy factor √(log(1 + s)/s) is its series 1 − s/4 (no 0/0, exact to 1e-16).
+CAUCHY_SERIES = 1e-8
+
+
+def robust_residuals(loss: str, scale, r: Float[Array, "n c"]) -> Float[Array, "n c"]:
+    """Per-point residuals rescaled so that their sum of squares is the robust cost: `r √(ρ(s)/s)`,
+    `s = ‖r‖²/δ²`, with ρ(s) = s (squared), 2√s − 1 beyond s = 1 (Huber), log(1 + s) (Cauchy)."""
+    if loss == "squared":
+        return r
+    s = jnp.sum(r * r, axis=1) / scale**2
+    small = s <= CAUCHY_SERIES if loss == "cauchy" else s <= 1.0
+    t = jnp.where(small, 1.0, s)  # the second `where`'s safe argument
+    if loss == "huber":
+        factor = jnp.sqrt((2 * jnp.sqrt(t) - 1) / t)
+    else:
+        factor = jnp.sqrt(jnp.log1p(t) / t)
+    return r * jnp.where(small, 1.0 if loss == "huber" else 1.0 - s / 4, factor)[:, None]

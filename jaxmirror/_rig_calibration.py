@@ -34,6 +34,9 @@ f / pitch pixels (so that it weighs like the tilt, in radians), rotations as rot
 start (radians). Covariances are reported in the physical parameters, rotations as rotation vectors.
 """
 
+import dataclasses
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -44,7 +47,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._conic_fit import FitResult
 from ._mirrors import Conic
-from ._misc import CentredFrame, is_concrete, safe_norm, tiny, unit
+from ._misc import LOSSES, OUTLIER_SCALES, CentredFrame, is_concrete, robust_residuals, safe_norm, tiny, unit
 from ._rig import Pose, Rig, rotation_matrix
 from ._solvers import GEODESIC_H, geodesic_acceleration
 from ._solvers import levenberg_marquardt as _written_out_lm
@@ -150,7 +153,8 @@ def _scaling(rig: Rig, names: tuple[str, ...], frame: CentredFrame) -> _Scaling:
 
 
 class _Problem(eqx.Module):
-    """Everything but the unknowns: the start (rig and poses), the scaling, the pattern."""
+    """Everything but the unknowns: the start (rig and poses), the scaling, the pattern, the loss of the
+    reprojection residuals (`robust_residuals`)."""
 
     rig: Rig
     rotations: Float[Array, "k 3 3"]
@@ -158,6 +162,8 @@ class _Problem(eqx.Module):
     scaling: _Scaling
     pattern: Float[Array, "n 3"]
     grid: int = eqx.field(static=True)
+    loss: str = eqx.field(static=True, default="squared")
+    loss_scale: float | Float[Array, ""] = 1.0
 
 
 def _view(problem: _Problem, rotation, translation, u: Float[Array, " 6"]) -> Float[Array, "n 3"]:
@@ -179,22 +185,40 @@ def _pixels(problem: _Problem, u: Float[Array, " p"], scene: Float[Array, "m 3"]
 
 
 def _reprojection(problem: _Problem, u, scene: Float[Array, "m 3"], observed: Float[Array, "k n 2"]):
-    """The reprojection residuals of the scene points (predicted minus observed pixels, `(m, 2)`), and where
-    the points are seen."""
+    """The reprojection residuals of the scene points (predicted minus observed pixels, `(m, 2)`, rescaled by
+    the problem's robust loss), and where the points are seen."""
     pixels, ok = _pixels(problem, u, scene)
-    return pixels - observed.reshape(-1, 2), ok
+    return robust_residuals(problem.loss, problem.loss_scale, pixels - observed.reshape(-1, 2)), ok
 
 
-def _ray_distances(problem: _Problem, u, scene: Float[Array, "m 3"], observed: Float[Array, "k n 2"]):
+def _ray_distances(
+    problem: _Problem, u, scene: Float[Array, "m 3"], observed: Float[Array, "k n 2"], scales=None
+):
     """The point-to-ray offsets of the scene points (units of ℓ, `(m, 3)`) from the rays of the observed pixels
     traced back through the rig of the unknowns, and where the camera rays meet the mirror: the reprojection
-    problem's cheap cousin, with no forward projection to solve."""
+    problem's cheap cousin, with no forward projection to solve. With `scales` (`(m,)`, `_ray_scales`) the
+    offsets are rescaled by the problem's robust loss."""
     rig = _rebuild(problem.scaling.to_physical(u), problem.rig, problem.scaling.names)
     x, d, hit = _traced_rays(rig, observed)
     x, d = x.reshape(-1, 3), d.reshape(-1, 3)
     offset = scene - x
-    perpendicular = offset - jnp.sum(offset * d, -1, keepdims=True) * d
-    return perpendicular / problem.scaling.length, hit.reshape(-1)
+    perpendicular = (offset - jnp.sum(offset * d, -1, keepdims=True) * d) / problem.scaling.length
+    if scales is not None:
+        perpendicular = robust_residuals(problem.loss, scales, perpendicular)
+    return perpendicular, hit.reshape(-1)
+
+
+def _ray_scales(problem: _Problem, u, pose_u, observed: Float[Array, "k n 2"]) -> Float[Array, " m"]:
+    """The robust loss's scale in ray-offset units, point by point: `loss_scale` pixels times the offset's
+    RMS derivative with respect to the point's observed pixel, at `(u, pose_u)`. Gross outliers then count
+    as little in the ray-space stage as in the reprojection stage."""
+    scene = jax.vmap(lambda r, t, v: _view(problem, r, t, v))(problem.rotations, problem.translations, pose_u)
+    offsets = lambda o: _ray_distances(problem, u, scene.reshape(-1, 3), o)[0]
+    # one unit tangent per pixel axis, shared by every point (each point's offset depends on its pixel only)
+    axes = jnp.eye(2)[:, None, None, :] * jnp.ones(observed.shape)[None]
+    derivatives = jax.vmap(lambda e: jax.jvp(offsets, (observed,), (e,))[1])(axes)
+    gain = jnp.sqrt(jnp.sum(derivatives**2, (0, 2)) / 2)
+    return problem.loss_scale * jnp.where(jnp.isfinite(gain) & (gain > 0), gain, 1.0)
 
 
 class _Linearised(eqx.Module):
@@ -261,7 +285,12 @@ def _residuals_jvp(primals, tangents):
     if not isinstance(dpose, SymbolicZero):
         tangent = tangent + jnp.einsum("knij,kj->kni", lin.pose_jacobian, dpose)
     if not isinstance(dobserved, SymbolicZero):
-        tangent = tangent - jnp.where(lin.used[:, :, None], dobserved, 0.0)
+        if problem.loss == "squared":
+            tangent = tangent - jnp.where(lin.used[:, :, None], dobserved, 0.0)
+        else:
+            # through the loss's rescaling (the projection, independent of the observations, is recomputed)
+            primal = lambda o: _residuals.fun(u, pose_u, o, visible, problem).reshape(lin.residuals.shape)
+            tangent = tangent + jax.jvp(primal, (observed,), (dobserved,))[1]
     return lin.residuals.reshape(-1), tangent.reshape(-1)
 
 
@@ -403,12 +432,13 @@ def _check_inputs(pattern, image_points, visible, name):
     return pattern, image_points, visible
 
 
-def _ray_space_residuals(y, args):
-    """`_ray_distances` of every used point, flat (for the solvers other than the written-out one)."""
+def _ray_space_residuals(y, args, measure):
+    """`measure` (`_ray_distances`) of every used point, flat (for the solvers other than the written-out
+    one)."""
     u, pose_u = y
     problem, observed, used = args
     scene = jax.vmap(lambda r, t, v: _view(problem, r, t, v))(problem.rotations, problem.translations, pose_u)
-    offsets, hit = _ray_distances(problem, u, scene.reshape(-1, 3), observed)
+    offsets, hit = measure(problem, u, scene.reshape(-1, 3), observed)
     keep = (used & hit.reshape(used.shape))[..., None]
     return jnp.where(keep, offsets.reshape(*used.shape, 3), 0.0).reshape(-1)
 
@@ -597,7 +627,7 @@ class RigCalibration(eqx.Module):
       `u0 v0` (pixels), `k1 k2` (static). This and the fields above carry derivatives (with respect to the
       observed pixels, implicitly through the solve); the statistics below do not.
     - `covariance`: σ̂² times the rig parameters' block of (JᵀJ)⁻¹ (the Schur complement of the poses),
-      σ̂² = ‖r‖² / (2 m − p − 6 k) over the m points used, shape `(p, p)`.
+      σ̂² = ‖r‖² / (2 m − p − 6 k) over the m inliers, shape `(p, p)`.
     - `sd`: the parameters' standard deviations, shape `(p,)`.
     - `relative_sd`: each parameter's `sd` relative to its scale, shape `(p,)`: the larger of the
       estimate's magnitude and the parameter's unit, so that a parameter whose value is zero has a finite
@@ -607,9 +637,11 @@ class RigCalibration(eqx.Module):
       point, 1 rad for the tilt, 1 for the distortion coefficients.
     - `pose_sd`: each view's pose standard deviations, `(k, 6)`: the rotation vector's three (rad), the
       translation's three (m).
-    - `residuals`: predicted minus observed pixels, `(k, n, 2)`, zero where a point is not used.
-    - `rms_residual`: their root mean square per coordinate over the points used, pixels.
+    - `residuals`: predicted minus observed pixels, `(k, n, 2)`, zero where a point is not an inlier.
+    - `rms_residual`: their root mean square per coordinate over the inliers, pixels.
     - `used`: `(k, n)`, the points observed, traced back at the start and seen at the estimate.
+    - `inliers`: `(k, n)`, the points the statistics (and `residuals`) are over: the `used` ones, and with a
+      robust `loss` only those whose residual is at most 3 `loss_scale`.
     - `condition_number`: of J in the solver's scaled unknowns.
     - `result`: a `FitResult`: the solver's, `rank_deficient` where J has no full rank, `not_visible` where
       an observed point is not seen at the estimate, `poorly_determined` where any parameter's `relative_sd`
@@ -628,9 +660,22 @@ class RigCalibration(eqx.Module):
     residuals: Float[Array, "k n 2"]
     rms_residual: Float[Array, ""]
     used: Bool[Array, "k n"]
+    inliers: Bool[Array, "k n"]
     condition_number: Float[Array, ""]
     result: FitResult
     num_steps: Int[Array, ""]
+
+
+def _restricted(lin: _Linearised, keep: Bool[Array, "k n"]) -> _Linearised:
+    """`lin` over the points `keep` only (the others' rows zero)."""
+    rows = keep[:, :, None]
+    return _Linearised(
+        jnp.where(rows, lin.residuals, 0.0),
+        jnp.where(rows[..., None], lin.rig_jacobian, 0.0),
+        jnp.where(rows[..., None], lin.pose_jacobian, 0.0),
+        lin.used & keep,
+        lin.ok,
+    )
 
 
 def _blocked_singular_values(
@@ -717,6 +762,8 @@ def calibrate_rig(
     max_steps: int = 256,
     max_condition: float = 1e12,
     max_relative_sd: float | Float[ArrayLike, "..."] = 0.5,
+    loss: str = "squared",
+    loss_scale: float = 1.0,
     grid: int = 16,
     throw: bool = True,
 ) -> RigCalibration:
@@ -745,6 +792,11 @@ def calibrate_rig(
     - `max_relative_sd`: a `relative_sd` of any parameter fitted above this gives
       `FitResult.poorly_determined`: a float, or an array (varied without recompiling), either scalar or
       one threshold per parameter, shape `(p,)` in the order of `names`.
+    - `loss`: `"squared"` (least squares), or a robust loss of each point's reprojection error, `"huber"` or
+      `"cauchy"`, as `calibrate_conic`'s: the reprojection stage minimises the residuals `r √(ρ(s)/s)`,
+      `s = ‖r‖²/loss_scale²`, and the ray-space stage before it the point-to-ray offsets with each point's
+      scale the offset of `loss_scale` pixels there.
+    - `loss_scale`: the robust loss's scale in pixels (static), about 2–3 times the pixel noise.
     - `grid`: `forward_project`'s initial-guess grid.
     - `throw`: raise (as optimistix does) when `result` is not `FitResult.successful`; `False` returns the
       `RigCalibration` with its `result` (under `vmap`, for example).
@@ -753,6 +805,10 @@ def calibrate_rig(
     and offset are one freedom (a rotation of the camera about the centre): fit one of them, or the result is
     `FitResult.rank_deficient`.
     """
+    if loss not in LOSSES:
+        raise ValueError(f"calibrate_rig: `loss` must be one of {LOSSES}, got {loss!r}")
+    if not loss_scale > 0:
+        raise ValueError(f"calibrate_rig: `loss_scale` must be positive, got {loss_scale}")
     if visible is None:
         visible = jnp.ones(jnp.shape(image_points)[:2], dtype=bool)
     pattern, image_points, visible = _check_inputs(pattern, image_points, visible, "calibrate_rig")
@@ -776,13 +832,16 @@ def calibrate_rig(
     frame = CentredFrame.of(points, start.centre)
     scaling = _scaling(start, names, frame)
     problem = jax.lax.stop_gradient(
-        _Problem(start, poses.rotation, poses.translation, scaling, pattern, grid)
+        _Problem(start, poses.rotation, poses.translation, scaling, pattern, grid, loss, loss_scale)
     )
     y0 = (scaling.from_physical(_physical(start, names)), jnp.zeros((k, 6)))
     # First the rig and poses that best explain the rays (cheap): from the nominal rig a tilt of a degree or
     # two turns the reflected rays by tens of degrees, and so the central start's poses.
     flat0 = jnp.concatenate([y0[0], y0[1].reshape(-1)])
     split = lambda y: (y[:p], y[p:].reshape(k, 6))
+    ray_measure = _ray_distances
+    if loss != "squared":
+        ray_measure = functools.partial(_ray_distances, scales=_ray_scales(problem, *y0, image_points))
     if type(solver) is optx.LevenbergMarquardt and solver.norm is optx.max_norm:
         # the blocked loop of the reprojection stage, on the ray offsets: p + 3 tangents a step, where the
         # dense loop's `jacfwd` took p + 6k and its solve was (p + 6k)-square
@@ -794,12 +853,12 @@ def calibrate_rig(
             rtol=solver.rtol,
             atol=solver.atol,
             max_steps=max_steps,
-            measure=_ray_distances,
+            measure=ray_measure,
         )
         rays = jnp.concatenate([u, pose_u.reshape(-1)])
     else:
         rays, ray_steps = _least_squares(
-            lambda y, *args: _ray_space_residuals(split(y), args),
+            lambda y, *args: _ray_space_residuals(split(y), args, ray_measure),
             solver,
             flat0,
             jax.lax.stop_gradient((problem, image_points, used)),
@@ -841,7 +900,14 @@ def calibrate_rig(
     rig = _rebuild(theta, start, names)
     estimated_poses = _poses(problem, pose_u)
     used_at_estimate = lin.used
-    m = jnp.sum(used_at_estimate)
+    if loss != "squared":
+        # The statistics are of the plain residuals over the inliers, as `calibrate_conic`'s: the robust
+        # residuals' Jacobian would shrink an outlier's rows, not drop them.
+        squared = dataclasses.replace(problem, loss="squared")
+        lin = _linearise(squared, *jax.lax.stop_gradient((u, pose_u, image_points)), used)
+        inliers = lin.used & (jnp.sum(lin.residuals**2, -1) <= (OUTLIER_SCALES * loss_scale) ** 2)
+        lin = _restricted(lin, inliers)
+    m = jnp.sum(lin.used)
     dof = jnp.maximum(2 * m - p - 6 * k, 1)
     inverse, pose_inverse, condition = _blocked_inverse(lin)
     sigma2 = jnp.sum(lin.residuals**2) / dof
@@ -873,6 +939,7 @@ def calibrate_rig(
         lin.residuals,
         jnp.sqrt(jnp.sum(lin.residuals**2) / jnp.maximum(2 * m, 1)),
         used_at_estimate,
+        lin.used,
         condition,
         result,
         ray_steps + reprojection_steps,

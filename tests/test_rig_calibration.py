@@ -364,3 +364,33 @@ def test_blocked_singular_values_match_the_dense_svd(views, rows, p):
     assert values.shape == (p + 6 * views,)
     np.testing.assert_allclose(values[: expected.size], expected, rtol=1e-12, atol=1e-13 * expected[0])
     np.testing.assert_allclose(values[expected.size :], 0.0, atol=1e-13 * expected[0])
+
+
+def test_calibrate_rig_robust_loss_removes_gross_outliers():
+    """Every 20th observed corner moved by 40 px: least squares is pulled several standard deviations off the
+    fit of the clean points alone; the Cauchy loss returns to it (within a fraction of a standard deviation)
+    and the Huber loss nearly so, each flagging exactly the moved points as outliers, with the clean rms and
+    standard deviations over its inliers."""
+    truth = rigs.tilted_rig("hyperboloid", tilt=(-0.04, 0.01), offset=(0.005, 0.004))
+    pattern = rigs.checkerboard()
+    poses = rigs.random_views(jax.random.key(1), _VIEWS)
+    pixels, visible = _observe(truth, poses, pattern)
+    nominal = rigs.tilted_rig("hyperboloid")
+    noisy = pixels + 0.5 * jax.random.normal(jax.random.key(3), pixels.shape)
+    bad = np.zeros(visible.shape, bool)
+    bad.reshape(-1)[::20] = True
+    bad &= np.asarray(visible)
+    corrupted = noisy.at[..., 0].add(jnp.where(bad, 40.0, 0.0))
+    clean = jm.calibrate_rig(nominal, pattern, noisy, visible & ~bad)
+    sd = np.asarray(clean.sd)
+    plain = jm.calibrate_rig(nominal, pattern, corrupted, visible, throw=False)
+    assert np.max(np.abs(np.asarray(plain.parameters - clean.parameters)) / sd) > 3
+    for loss, tolerance in (("cauchy", 0.3), ("huber", 1.0)):
+        robust = jm.calibrate_rig(nominal, pattern, corrupted, visible, loss=loss, loss_scale=1.5)
+        np.testing.assert_array_equal(robust.inliers, np.asarray(robust.used) & ~bad)
+        error = np.abs(np.asarray(robust.parameters - clean.parameters)) / sd
+        assert error.max() < tolerance, (loss, error)
+        assert 0.4 < float(robust.rms_residual) < 0.6, loss
+        np.testing.assert_allclose(robust.sd, sd, rtol=0.1)
+    with pytest.raises(ValueError, match="loss"):
+        jm.calibrate_rig(nominal, pattern, noisy, visible, loss="l1")
