@@ -45,11 +45,26 @@ def _same_block(segments: Int[Array, " n"] | None, n: int, shift: int) -> Bool[A
     return inside & (neighbour == segments)
 
 
-def _shifted(x: Float[Array, "n m"], di: int, dj: int) -> Float[Array, "n m"]:
-    """`x[i + di, j + dj]` at `[i, j]`, `+inf` outside the matrix."""
-    padded = jnp.pad(x, 1, constant_values=jnp.inf)
-    n, m = x.shape
-    return jax.lax.dynamic_slice(padded, (1 + di, 1 + dj), (n, m))
+def _minima(
+    bordered: Float[Array, "_rows _cols"],
+    row_ok: dict[int, Bool[Array, " _n"]],
+    col_ok: dict[int, Bool[Array, " _m"]],
+) -> Bool[Array, "_n _m"]:
+    """The tie rule of `local_minima` at the entries `bordered[1:-1, 1:-1]`, whose neighbours beyond them are
+    the one-entry border.
+
+    `row_ok[d]`, `col_ok[d]` (`d` in -1, 0, 1): whether the row (column) `d` away from each entry's is one it
+    is compared with; a border entry's value is read only where it is not, so any value will do there.
+    """
+    n, m = bordered.shape[0] - 2, bordered.shape[1] - 2
+    centre = bordered[1:-1, 1:-1]
+    minimum = jnp.isfinite(centre)
+    for offsets, compare in ((_BEFORE, jnp.less), (_AFTER, jnp.less_equal)):
+        for di, dj in offsets:
+            neighbour = lax.slice(bordered, (1 + di, 1 + dj), (1 + di + n, 1 + dj + m))
+            valid = row_ok[di][:, None] & col_ok[dj][None, :]
+            minimum = minimum & (~valid | compare(centre, neighbour))
+    return minimum
 
 
 def local_minima(
@@ -87,14 +102,9 @@ def local_minima(
     row_ok = {d: _same_block(rows, n, d) for d in (-1, 0, 1)}
     col_ok = {d: _same_block(cols, m, d) for d in (-1, 0, 1)}
     # Written out once: the comparisons read it at nine offsets, and a `distance` computed in the same jit
-    # (`transition_mask`'s normalised distance, from three W × W matrices) was formed at every one.
-    distance = lax.optimization_barrier(distance)
-    minimum = jnp.isfinite(distance)
-    for offsets, compare in ((_BEFORE, jnp.less), (_AFTER, jnp.less_equal)):
-        for di, dj in offsets:
-            valid = row_ok[di][:, None] & col_ok[dj][None, :]
-            minimum = minimum & (~valid | compare(distance, _shifted(distance, di, dj)))
-    return minimum
+    # was formed at every one.
+    bordered = lax.optimization_barrier(jnp.pad(distance, 1, constant_values=jnp.inf))
+    return _minima(bordered, row_ok, col_ok)
 
 
 class Thresholds(eqx.Module):
@@ -148,7 +158,7 @@ def normalised_distance(
 
     The normalised distance, shape `(n, m)`; `+inf` where a used distance is `+inf` (an excluded pair).
     """
-    out = jnp.zeros(jnp.shape(point_cloud))
+    out = jnp.zeros(jnp.shape(point_cloud), jnp.result_type(point_cloud, linear, angular))
     for d, tau in (
         (point_cloud, thresholds.point_cloud),
         (linear, thresholds.linear),
@@ -227,14 +237,34 @@ class TransitionDatabase(eqx.Module):
         node), and one within the same clip that moves by at most one window (it would replay or skip a
         fraction of a step: Kovar's trivial transitions along the diagonal).
         """
+        leaves, arrives = self._ends()
+        return _allowed(self.window, (leaves, self.clip, self.start), (arrives, self.clip, self.start))
+
+    def _ends(self) -> tuple[Bool[Array, " w"], Bool[Array, " w"]]:
+        """Per window, whether a transition may leave at it (it is not at its clip's first frame) and arrive
+        on it (the clip goes on after it)."""
         offsets = jnp.asarray(self.clip_offsets)
         local = self.start - offsets[self.clip]
         frames = jnp.asarray(self.clip_frames)[self.clip]
-        leaves = local >= 1
-        arrives = local + self.window <= frames - 1
-        same = self.clip[:, None] == self.clip[None, :]
-        near = jnp.abs(self.start[:, None] - self.start[None, :]) <= self.window
-        return leaves[:, None] & arrives[None, :] & ~(same & near)
+        return local >= 1, local + self.window <= frames - 1
+
+
+def _allowed(
+    window: int,
+    rows: tuple[Bool[Array, " n"], Int[ArrayLike, " n"], Int[ArrayLike, " n"]],
+    cols: tuple[Bool[Array, " m"], Int[ArrayLike, " m"], Int[ArrayLike, " m"]],
+) -> Bool[Array, "n m"]:
+    """`TransitionDatabase.allowed` between some windows: `rows` are `(leaves, clip, start)` of the windows
+    left, `cols` `(arrives, clip, start)` of those arrived on (see `TransitionDatabase._ends`)."""
+    (leaves, clip_r, start_r), (arrives, clip_c, start_c) = rows, cols
+    # In int32, which holds any concatenation's frame numbers: with x64 on, int64 comparisons took the
+    # blocks of `transition_mask` twice as long, their vectors half as wide as float32's.
+    clip_r, start_r, clip_c, start_c = (
+        jnp.asarray(x).astype(jnp.int32) for x in (clip_r, start_r, clip_c, start_c)
+    )
+    same = clip_r[:, None] == clip_c[None, :]
+    near = jnp.abs(start_r[:, None] - start_c[None, :]) <= window
+    return leaves[:, None] & arrives[None, :] & ~(same & near)
 
 
 def window_layout(clip_frames: tuple[int, ...], window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -259,28 +289,63 @@ def window_layout(clip_frames: tuple[int, ...], window: int) -> tuple[np.ndarray
     return clip_of[keep], starts[keep], keep
 
 
+# Bytes of one block of rows of the normalised distance in `transition_mask`: a few MB, written once and read
+# back at nine offsets while still in cache, and far below glibc's 32 MB mmap threshold, past which every call
+# faulted its buffers in afresh (a W × W float32 intermediate at 3856 windows cost 30-45 ms that way).
+_BLOCK_BYTES = 2**22
+
+
 @eqx.filter_jit
-def transition_mask(database: TransitionDatabase, thresholds: Thresholds) -> Bool[Array, "w w"]:
+def transition_mask(
+    database: TransitionDatabase, thresholds: Thresholds, *, block_rows: int | None = None
+) -> Bool[Array, "w w"]:
     """Transition candidates: local minima of the normalised distance, within all thresholds, allowed.
 
     Minima are taken within each clip pair's block of the matrix; compiled (one compilation per database
     shape: run eagerly, its dozen W × W operations cost 3.4-4.4 s at 3856 windows), and vmap-able over batched
-    `thresholds`.
+    `thresholds`. The matrix is formed a block of rows at a time, each block with the rows above and below it,
+    so that nothing but the three distances and the mask is W × W.
 
     **Arguments:**
 
     - `database`: the window distances.
     - `thresholds`: scalar `Thresholds` (vmap for a sweep).
+    - `block_rows`: rows of the normalised distance formed at a time (static); the default takes about 4 MB of
+        them. The mask does not depend on it.
 
     **Returns:**
 
     Boolean mask of shape `(w, w)`: `[i, j]` is a transition from window `i` to window `j`.
     """
-    s = normalised_distance(database.point_cloud, database.linear, database.angular, thresholds)
-    # Minima are found on the full matrix and excluded pairs dropped afterwards, so the slope down into the
-    # diagonal valley of a clip against itself yields no spurious candidates at the edge of the exclusion.
-    minima = local_minima(s, rows=database.clip, cols=database.clip)
-    return minima & (s <= 1.0) & database.allowed()
+    w = database.clip.shape[0]
+    count = block_rows if block_rows is not None else _BLOCK_BYTES // (4 * max(w, 1))
+    if count < 1:
+        raise ValueError(f"transition_mask: `block_rows` must be >= 1, got {count}")
+    count = max(1, min(w, count))
+    row_ok = {d: _same_block(database.clip, w, d) for d in (-1, 0, 1)}
+    leaves, arrives = database._ends()
+    arrive_on = (arrives, database.clip, database.start)
+    distances = (database.point_cloud, database.linear, database.angular)
+
+    def block(k, mask):
+        first = jnp.minimum(k * count, w - count)  # the last block overlaps the one before it: one shape
+        # The block's rows and the rows above and below it, an edge row repeated (it is never compared).
+        halo = jnp.clip(first - 1 + jnp.arange(count + 2), 0, w - 1)
+        rows = halo[1:-1]
+        s = normalised_distance(*(jnp.take(d, halo, axis=0) for d in distances), thresholds)
+        # Edge columns repeated too, by concatenation: fused after the divisions, a `jnp.pad` ran 5x slower on
+        # XLA's CPU backend than they did. Written out once, as in `local_minima`.
+        bordered = lax.optimization_barrier(jnp.pad(s, ((0, 0), (1, 1)), mode="edge"))
+        # Minima are found on the full matrix and excluded pairs dropped afterwards, so the slope down into
+        # the diagonal valley of a clip against itself yields no spurious candidates at the exclusion's edge.
+        minima = _minima(bordered, {d: ok[rows] for d, ok in row_ok.items()}, row_ok)
+        allowed = _allowed(
+            database.window, (leaves[rows], database.clip[rows], database.start[rows]), arrive_on
+        )
+        candidates = minima & (bordered[1:-1, 1:-1] <= 1.0) & allowed
+        return lax.dynamic_update_slice_in_dim(mask, candidates, first, axis=0)
+
+    return lax.fori_loop(0, -(-w // count), block, jnp.zeros((w, w), bool))
 
 
 # Clips differ in length: the frame axis is not bound across the sequences (`_frames`).

@@ -127,6 +127,24 @@ def test_transition_mask_against_brute_force(tau):
     assert mask.any() and np.array_equal(mask, expect)
 
 
+@pytest.mark.parametrize("block_rows", [1, 2, 7, 50, 1000])
+@pytest.mark.parametrize("ties", [False, True])
+def test_transition_mask_blocks_against_brute_force(block_rows, ties):
+    # Blocks of rows that do not divide the windows (the last overlaps the one before it), one row each, and
+    # one block: the rows above and below each block, and its seams, must compare as the full matrix does.
+    db = synthetic_database(seed=4)
+    if ties:  # coarse values: equal neighbours across the seams, where the tie rule decides
+        db = database_from_fields(
+            np.round(db.point_cloud, 2), np.round(db.linear), db.angular, db.clip_frames, db.window
+        )
+    tau = dict(point_cloud=0.08, linear=15.0)
+    mask = jaxmotion.transition_mask(db, jaxmotion.Thresholds(**tau), block_rows=block_rows)
+    s = np.maximum(np.asarray(db.point_cloud) / tau["point_cloud"], np.asarray(db.linear) / tau["linear"])
+    clip = np.asarray(db.clip)
+    expect = brute_minima(s, clip, clip) & brute_allowed(db) & (s <= 1.0)
+    assert expect.any() and np.array_equal(np.asarray(mask), expect)
+
+
 def test_transition_mask_vmap_equals_loop():
     db = synthetic_database(seed=3)
     pc = np.array([0.06, 0.07, 0.09])
