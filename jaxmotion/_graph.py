@@ -124,8 +124,10 @@ def graph_from_transitions(
     distance = np.zeros(t) if distance is None else np.asarray(distance, dtype=np.float64)
     if pairs.shape != (t, 2) or distance.shape != (t,):
         raise ValueError(f"graph_from_transitions: `pairs` must be ({t}, 2) and `distance` ({t},)")
+    boundary = np.zeros(total + 1, dtype=bool)  # a lookup per frame: `np.isin` of every transition is slower
+    boundary[offsets] = True
     for name, frames in (("leave", leave), ("arrive", arrive)):
-        bad = np.isin(frames, offsets) | (frames < 0) | (frames > total)
+        bad = boundary[np.clip(frames, 0, total)] | (frames < 0) | (frames > total)
         if np.any(bad):
             raise ValueError(
                 f"graph_from_transitions: `{name}` frame {int(frames[bad][0])} is a clip boundary or outside the "
@@ -136,12 +138,18 @@ def graph_from_transitions(
             f"graph_from_transitions: a transition leaves and arrives at frame {int(leave[leave == arrive][0])}: "
             "that is a continuation"
         )
-    starts = np.unique(np.concatenate([offsets[:-1], leave, arrive]))
+    # Cuts marked per frame, not sorted out of the transitions (`np.unique` and `np.searchsorted` of tens of
+    # thousands of them took 9 of graph_from_transitions' 12 ms at 3856 windows): nodes start at the cuts,
+    # and a transition leaves the node holding frame `leave - 1` for the one starting at `arrive`.
+    cut = np.zeros(total, dtype=bool)
+    cut[offsets[:-1]] = cut[leave] = cut[arrive] = True
+    starts = np.flatnonzero(cut)
+    node_of_frame = np.cumsum(cut) - 1
     node_clip = np.searchsorted(offsets, starts, side="right") - 1
     node_stop = np.append(starts[1:], total)
-    inner = np.flatnonzero(~np.isin(starts, offsets))
-    src = np.concatenate([inner - 1, np.searchsorted(starts, leave, side="right") - 2])
-    dst = np.concatenate([inner, np.searchsorted(starts, arrive)])
+    inner = np.flatnonzero(~boundary[starts])
+    src = np.concatenate([inner - 1, node_of_frame[leave - 1]])
+    dst = np.concatenate([inner, node_of_frame[arrive]])
     return MotionGraph(
         node_clip=node_clip,
         node_start=starts,
