@@ -59,6 +59,21 @@ def test_local_minima_random_with_ties_and_blocks(seed):
     assert np.array_equal(np.asarray(jitted), brute_minima(d, rows, cols))
 
 
+@pytest.mark.parametrize("seed", [2, 3])
+def test_local_minima_with_nan_and_inf_against_brute_force(seed):
+    # A NaN neighbour is compared (and fails every comparison) unless it lies in another block; a NaN or +inf
+    # entry is never a minimum.
+    rng = np.random.default_rng(seed)
+    d = rng.integers(0, 5, size=(19, 16)).astype(float)
+    d[rng.random(d.shape) < 0.08] = np.nan
+    d[rng.random(d.shape) < 0.05] = np.inf
+    rows, cols = np.repeat([0, 1], [9, 10]), np.repeat([0, 1, 2], [4, 7, 5])
+    expect = brute_minima(d, rows, cols)
+    assert expect.any() and np.array_equal(
+        np.asarray(jaxmotion.local_minima(d, rows=rows, cols=cols)), expect
+    )
+
+
 def test_local_minima_plateau_gives_one():
     i, j = np.mgrid[0:5, 0:5]
     d = 2.0 + 0.1 * ((i - 2) ** 2 + (j - 2) ** 2)
