@@ -292,10 +292,11 @@ def window_layout(clip_frames: tuple[int, ...], window: int) -> tuple[np.ndarray
     return clip_of[keep], starts[keep], keep
 
 
-# Bytes of one block of rows of the normalised distance in `transition_mask`: a few MB, written once and read
-# back at nine offsets while still in cache, and far below glibc's 32 MB mmap threshold, past which every call
-# faulted its buffers in afresh (a W × W float32 intermediate at 3856 windows cost 30-45 ms that way).
-_BLOCK_BYTES = 2**22
+# Bytes of one block of rows of the normalised distance in `transition_mask`: about a core's L2 cache, written
+# once and read back from it, and far below glibc's 32 MB mmap threshold, past which every call faulted its
+# buffers in afresh (a W × W float32 intermediate at 3856 windows cost 30-45 ms that way). Blocks of 0.5 to
+# 4 MB measured alike on the shared 2-core machine, of 0.25 MB slower.
+_BLOCK_BYTES = 2**20
 
 
 @eqx.filter_jit
@@ -313,7 +314,7 @@ def transition_mask(
 
     - `database`: the window distances.
     - `thresholds`: scalar `Thresholds` (vmap for a sweep).
-    - `block_rows`: rows of the normalised distance formed at a time (static); the default takes about 4 MB of
+    - `block_rows`: rows of the normalised distance formed at a time (static); the default takes about 1 MB of
         them. The mask does not depend on it.
 
     **Returns:**
