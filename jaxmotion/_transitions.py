@@ -322,10 +322,10 @@ def transition_mask(
     Boolean mask of shape `(w, w)`: `[i, j]` is a transition from window `i` to window `j`.
     """
     w = database.clip.shape[0]
-    count = block_rows if block_rows is not None else _BLOCK_BYTES // (4 * max(w, 1))
-    if count < 1:
-        raise ValueError(f"transition_mask: `block_rows` must be >= 1, got {count}")
-    count = max(1, min(w, count))
+    if block_rows is not None and block_rows < 1:
+        raise ValueError(f"transition_mask: `block_rows` must be >= 1, got {block_rows}")
+    default = max(1, _BLOCK_BYTES // (4 * max(w, 1)))
+    count = max(1, min(w, default if block_rows is None else block_rows))
     row_ok = {d: _same_block(database.clip, w, d) for d in (-1, 1)}
     leaves, arrives = database._ends()
     arrive_on = (arrives, database.clip, database.start)
