@@ -59,6 +59,21 @@ def test_local_minima_random_with_ties_and_blocks(seed):
     assert np.array_equal(np.asarray(jitted), brute_minima(d, rows, cols))
 
 
+@pytest.mark.parametrize("seed", [2, 3])
+def test_local_minima_with_nan_and_inf_against_brute_force(seed):
+    # A NaN neighbour is compared (and fails every comparison) unless it lies in another block; a NaN or +inf
+    # entry is never a minimum.
+    rng = np.random.default_rng(seed)
+    d = rng.integers(0, 5, size=(19, 16)).astype(float)
+    d[rng.random(d.shape) < 0.08] = np.nan
+    d[rng.random(d.shape) < 0.05] = np.inf
+    rows, cols = np.repeat([0, 1], [9, 10]), np.repeat([0, 1, 2], [4, 7, 5])
+    expect = brute_minima(d, rows, cols)
+    assert expect.any() and np.array_equal(
+        np.asarray(jaxmotion.local_minima(d, rows=rows, cols=cols)), expect
+    )
+
+
 def test_local_minima_plateau_gives_one():
     i, j = np.mgrid[0:5, 0:5]
     d = 2.0 + 0.1 * ((i - 2) ** 2 + (j - 2) ** 2)
@@ -125,6 +140,24 @@ def test_transition_mask_against_brute_force(tau):
     for k, v in tau.items():
         expect &= np.asarray(d[k]) <= v
     assert mask.any() and np.array_equal(mask, expect)
+
+
+@pytest.mark.parametrize("block_rows", [1, 2, 7, 50, 1000])
+@pytest.mark.parametrize("ties", [False, True])
+def test_transition_mask_blocks_against_brute_force(block_rows, ties):
+    # Blocks of rows that do not divide the windows (the last overlaps the one before it), one row each, and
+    # one block: the rows above and below each block, and its seams, must compare as the full matrix does.
+    db = synthetic_database(seed=4)
+    if ties:  # coarse values: equal neighbours across the seams, where the tie rule decides
+        db = database_from_fields(
+            np.round(db.point_cloud, 2), np.round(db.linear), db.angular, db.clip_frames, db.window
+        )
+    tau = dict(point_cloud=0.08, linear=15.0)
+    mask = jaxmotion.transition_mask(db, jaxmotion.Thresholds(**tau), block_rows=block_rows)
+    s = np.maximum(np.asarray(db.point_cloud) / tau["point_cloud"], np.asarray(db.linear) / tau["linear"])
+    clip = np.asarray(db.clip)
+    expect = brute_minima(s, clip, clip) & brute_allowed(db) & (s <= 1.0)
+    assert expect.any() and np.array_equal(np.asarray(mask), expect)
 
 
 def test_transition_mask_vmap_equals_loop():
