@@ -26,7 +26,7 @@ from ._camera import Camera
 from ._mirrors import Conic
 from ._misc import CentredFrame, check_points, finite_points, safe_norm, unit
 from ._reflection import bisector
-from ._solvers import levenberg_marquardt
+from ._solvers import block_arrow_jacobian, levenberg_marquardt
 
 _DOGLEG = optx.Dogleg(rtol=1e-10, atol=1e-10, linear_solver=lx.SVD())
 _LEVENBERG_MARQUARDT = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
@@ -103,7 +103,8 @@ def _literal_residuals(u: Float[ArrayLike, " 9"], args) -> Float[Array, " 9"]:
 
 
 def _wellposed_residuals(u: Float[ArrayLike, " k"], args) -> Float[Array, " m"]:
-    """Per point F(x_j)/(‖∇F‖ ℓ) and N(x_j) × h_j; unknowns (d_j/ℓ, A, B'/ℓ, C'/ℓ²)."""
+    """Per point F(x_j)/(‖∇F‖ ℓ) and N(x_j) × h_j, the point's four rows together (they depend on its own
+    height and on A, B, C only: a block-arrow Jacobian); unknowns (d_j/ℓ, A, B'/ℓ, C'/ℓ²)."""
     data, frame = args
     n = data.directions.shape[0]
     heights, A, B, C = _decode(u, n, frame)
@@ -116,7 +117,7 @@ def _wellposed_residuals(u: Float[ArrayLike, " k"], args) -> Float[Array, " m"]:
     norm = safe_norm(gradient)
     norm = jnp.where(norm > 0, norm, 1.0)
     cross = jnp.cross(gradient / norm[:, None], _bisectors(data, x))
-    return jnp.concatenate([implicit / (norm * frame.scale), cross.reshape(-1)])
+    return jnp.concatenate([(implicit / (norm * frame.scale))[:, None], cross], axis=1).reshape(-1)
 
 
 def _linear_conic(x: Float[ArrayLike, "n 3"], data: _Data, frame: CentredFrame) -> Float[Array, "3"]:
@@ -235,18 +236,24 @@ def _written_out(solver) -> bool:
     return type(solver) in (optx.Dogleg, optx.LevenbergMarquardt) and solver.norm is optx.max_norm
 
 
-def _solve(residuals, solver, start: _Start, data: _Data, max_steps):
-    """The solution from one start, its `optx.RESULTS` and the steps taken."""
+def _solve(residuals, solver, start: _Start, data: _Data, max_steps, block_arrow: bool):
+    """The solution from one start, its `optx.RESULTS` and the steps taken. With `block_arrow` (residuals in
+    per-point blocks, each depending on its own height and A, B, C) the written-out dogleg steps through the
+    Jacobian's blocks (`_solvers.block_arrow_jacobian`: O(n) per step instead of O(n³))."""
     args = (data, start.frame)
     if _written_out(solver):
+        dogleg = type(solver) is optx.Dogleg
+        flat = lambda u, data, frame: residuals(u, (data, frame))
+        structured = block_arrow_jacobian(flat, data.directions.shape[0]) if block_arrow and dogleg else None
         return levenberg_marquardt(
-            lambda u, data, frame: residuals(u, (data, frame)),
+            flat,
             start.u,
             args,
             rtol=solver.rtol,
             atol=solver.atol,
             max_steps=max_steps,
-            dogleg=type(solver) is optx.Dogleg,
+            value_and_jacobian=structured,
+            dogleg=dogleg,
         )
     if isinstance(solver, optx.AbstractRootFinder):
         solution = optx.root_find(residuals, solver, start.u, args=args, max_steps=max_steps, throw=False)
@@ -255,9 +262,9 @@ def _solve(residuals, solver, start: _Start, data: _Data, max_steps):
     return solution.value, solution.result, solution.stats["num_steps"]
 
 
-def _solve_and_check(residuals, solver, start: _Start, data: _Data, max_steps, max_condition):
+def _solve_and_check(residuals, solver, start: _Start, data: _Data, max_steps, max_condition, block_arrow):
     n = data.directions.shape[0]
-    value, solver_result, num_steps = _solve(residuals, solver, start, data, max_steps)
+    value, solver_result, num_steps = _solve(residuals, solver, start, data, max_steps, block_arrow)
     heights, A, B, C = _decode(value[: n + 3], n, start.frame)
     alphas = value[n + 3 :] / start.frame.scale
     x = _ray_points(data, heights)
@@ -296,9 +303,11 @@ def _solve_and_check(residuals, solver, start: _Start, data: _Data, max_steps, m
     )
 
 
-def _best(residuals, solver, starts: _Start, data: _Data, max_steps: int, max_condition):
+def _best(residuals, solver, starts: _Start, data: _Data, max_steps: int, max_condition, block_arrow: bool):
     """Solve from every start (vmapped); keep the one that passes our checks with the least cost."""
-    solve = lambda start: _solve_and_check(residuals, solver, start, data, max_steps, max_condition)
+    solve = lambda start: _solve_and_check(
+        residuals, solver, start, data, max_steps, max_condition, block_arrow
+    )
     if starts.u.shape[0] == 1:
         # one start (a local fit): no vmap, under which the solver's conditionals would run both branches
         return solve(jax.tree.map(lambda a: a[0], starts))
@@ -382,8 +391,10 @@ def conic_from_points(
       1e-10`: with the camera on the axis the cost has a long curved valley in which Levenberg–Marquardt takes
       hundreds of steps, dogleg tens). `optx.Dogleg` and `optx.LevenbergMarquardt` with the default max norm
       run written out (`_solvers.levenberg_marquardt`: one `jacfwd` of the residuals per step and, for the
-      dogleg, an SVD least squares whatever the `linear_solver`), which compiles and runs several times faster
-      than `optx.least_squares`; other solvers run through optimistix.
+      dogleg, whatever the `linear_solver`, the minimum-norm least-squares step through the Jacobian's
+      block-arrow structure, each point's rows depending on its own height and on A, B, C: the heights
+      eliminated point by point and an SVD of the remaining 4n × 3 system, O(n) per step), which compiles and
+      runs several times faster than `optx.least_squares`; other solvers run through optimistix.
     - `max_steps`: the solver's step limit.
     - `max_condition`: a condition number above this gives `FitResult.rank_deficient`.
     - `throw`: raise (as optimistix does) when `result` is not `FitResult.successful`; pass `False` to get the
@@ -402,7 +413,8 @@ def conic_from_points(
             f"conic_from_points: `starts` must be at least {1 if init is None else 0}, got {starts}"
         )
     data = _data(camera, image_points, scene_points, pixels, opening if init is None else init.opening)
-    solved = _best(_wellposed_residuals, solver, _starts(data, init, starts), data, max_steps, max_condition)
+    starts_ = _starts(data, init, starts)
+    solved = _best(_wellposed_residuals, solver, starts_, data, max_steps, max_condition, block_arrow=True)
     fit = ConicFit(
         Conic(*solved.abc, opening=data.opening),
         solved.heights,
@@ -490,7 +502,7 @@ def conic_from_three_points(
     starts_ = _Start(
         jnp.concatenate([starts_.u, alphas * starts_.frame.scale[:, None]], axis=1), starts_.frame
     )
-    solved = _best(_literal_residuals, solver, starts_, data, max_steps, max_condition)
+    solved = _best(_literal_residuals, solver, starts_, data, max_steps, max_condition, block_arrow=False)
     return LiteralConicFit(
         Conic(*solved.abc, opening=data.opening),
         solved.heights,

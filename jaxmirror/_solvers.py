@@ -1,9 +1,11 @@
 """A written-out Levenberg–Marquardt with implicit derivatives, shared by `calibrate_conic`, `calibrate_rig`'s
 sub-problems and `conic_from_points`."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
+from jaxtyping import Array, Float
 
 from ._misc import tiny
 
@@ -30,7 +32,9 @@ def levenberg_marquardt(
     `ImplicitAdjoint` gives them. `value_and_jacobian(u, *args)` gives the residuals and their Jacobian
     (default: `jax.jacfwd` of `residuals`); with `has_aux` it gives `(r, J, aux)`, and the `aux` of the
     solution (evaluated with it, no derivatives) is returned too, so that a caller's statistics there need no
-    further evaluation. Returns the solution, an `optx.RESULTS` and the steps taken (and the `aux`).
+    further evaluation; with `dogleg`, the Jacobian may be a `BlockArrow` (see `block_arrow_jacobian`), whose
+    steps cost O(n) instead of O(n³). Returns the solution, an `optx.RESULTS` and the steps taken (and the
+    `aux`).
 
     With `dogleg`, the steps are optimistix's `Dogleg` instead (written out the same way): the Gauss–Newton
     step by least squares (`_gauss_newton_step`: the normal equations where J is well conditioned, else
@@ -55,8 +59,11 @@ def levenberg_marquardt(
     def solve(args):
         args = jax.lax.stop_gradient(args)
         p = u0.shape[0]
-        m = jax.eval_shape(lambda u: residuals(u, *args), u0).shape[0]
-        aux0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(evaluate, u0, *args)[2])
+        r0, jacobian0, aux0 = jax.tree.map(
+            lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(evaluate, u0, *args)
+        )
+        if isinstance(jacobian0, BlockArrow) and not dogleg:
+            raise ValueError("levenberg_marquardt: a `BlockArrow` Jacobian takes `dogleg=True`")
 
         # One evaluation of the residuals and their Jacobian per iteration, at `trial`: the first iteration
         # evaluates the start (and counts no step), the others a step. The evaluation (a `forward_project`
@@ -82,8 +89,8 @@ def levenberg_marquardt(
                 )
             accept = better | ~started
             keep = lambda new, old: jnp.where(accept, new, old)
-            u, r, jacobian = keep(trial, u), keep(r_new, r), keep(jacobian_new, jacobian)
-            aux = jax.tree.map(keep, aux_new, aux)
+            u, r = keep(trial, u), keep(r_new, r)
+            jacobian, aux = jax.tree.map(keep, (jacobian_new, aux_new), (jacobian, aux))
             # (a trial within the tolerances of the kept point stops the solve even where rounding makes it
             # no better: at a zero-residual solution the damping otherwise grows, or the trust region
             # shrinks, until rounding happens to accept)
@@ -106,8 +113,8 @@ def levenberg_marquardt(
         keep_going = lambda state: ~state[7] | (~state[6] & (state[5] < max_steps))
         init = (
             u0,
-            jnp.zeros(m, u0.dtype),
-            jnp.zeros((m, p), u0.dtype),
+            r0,
+            jacobian0,
             aux0,
             jnp.asarray(1.0 if dogleg else 1e-3, u0.dtype),
             jnp.asarray(0),
@@ -175,16 +182,128 @@ def geodesic_acceleration(solve, moved, along, delta, h=GEODESIC_H, alpha=0.75):
     return jax.tree.map(lambda x: jnp.where(finite, cap * x, 0.0), a)
 
 
+class BlockArrow(eqx.Module):
+    """A Jacobian whose rows fall in n blocks of q, the j-th depending only on the j-th of the first n unknowns
+    (its own) and on the last s (shared): `J = [D | E]`, D block diagonal with one column `own[j]` per block,
+    E the blocks `shared[j]` stacked. Residuals go with it as shape `(n, q)`.
+
+    **Fields:**
+
+    - `own`: ∂r_j/∂u_j, shape `(n, q)`.
+    - `shared`: ∂r_j/∂u_shared, shape `(n, q, s)`.
+    """
+
+    own: Float[Array, "n q"]
+    shared: Float[Array, "n q s"]
+
+
+def block_arrow_jacobian(residuals, n: int):
+    """`levenberg_marquardt`'s `value_and_jacobian` for residuals of block-arrow structure (`BlockArrow`):
+    rows in n consecutive blocks of q, the j-th depending only on `u[j]` and on `u[n:]`.
+
+    Since no two blocks share an own unknown, one forward-mode tangent along all of them (1 on `u[:n]`) gives
+    every block's own column at once (a compressed Jacobian, Curtis, Powell and Reid's), and s more the
+    shared columns: 1 + s tangents instead of n + s.
+
+    **Arguments:**
+
+    - `residuals`: `residuals(u, *args)`, shape `(n q,)`, block j in rows `j q … (j + 1) q − 1`.
+    - `n`: the number of blocks (and of own unknowns, first in `u`).
+
+    **Returns:** `value_and_jacobian(u, *args) ↦ (r, J)`, with r of shape `(n, q)` and J a `BlockArrow`.
+    """
+
+    def value_and_jacobian(u, *args):
+        s = u.shape[0] - n
+        own = jnp.concatenate([jnp.ones(n, u.dtype), jnp.zeros(s, u.dtype)])
+        tangents = jnp.concatenate([own[:, None], jnp.eye(n + s, s, -n, dtype=u.dtype)], axis=1)
+        compressed, r = jax.jacfwd(lambda c: (residuals(u + tangents @ c, *args),) * 2, has_aux=True)(
+            jnp.zeros(1 + s, u.dtype)
+        )
+        q = r.shape[0] // n
+        compressed = compressed.reshape(n, q, 1 + s)
+        return r.reshape(n, q), BlockArrow(compressed[..., 0], compressed[..., 1:])
+
+    return value_and_jacobian
+
+
+def _mv(jacobian, v):
+    """`J v`, in the layout of the residuals."""
+    if isinstance(jacobian, BlockArrow):
+        n = jacobian.own.shape[0]
+        return jacobian.own * v[:n, None] + jacobian.shared @ v[n:]
+    return jacobian @ v
+
+
+def _transpose_mv(jacobian, w):
+    """`Jᵀ w`, w in the layout of the residuals."""
+    if isinstance(jacobian, BlockArrow):
+        own = jnp.sum(jacobian.own * w, axis=-1)
+        return jnp.concatenate([own, jnp.einsum("jqs,jq->s", jacobian.shared, w)])
+    return jacobian.T @ w
+
+
+def _block_arrow_gauss_newton_step(jacobian: BlockArrow, r: Float[Array, "n q"]) -> Float[Array, " p"]:
+    """The minimum-norm Gauss–Newton step `−J⁺ r` of a `BlockArrow` J in O(n) (`jnp.linalg.lstsq` of the dense
+    J, an SVD, is O(n³)): each block's own column `a_j` is projected out of its rows (`P_j = I − a_j a_jᵀ/‖a_j‖²`,
+    what a QR factorisation of J's first n columns does), the shared step is the least squares of the reduced
+    `(n q) × s` system `P E δ_s = −P r` (an SVD, as accurate as the dense one: no normal equations), and each
+    own step follows from its block, `δ_j = −a_jᵀ(r_j + E_j δ_s)/‖a_j‖²`.
+
+    Singular values below `jnp.linalg.lstsq`'s cut (`eps · max(m, p)` of the largest) count as zero, as
+    there: a negligible own column leaves its unknown's step at zero, and a null direction w of the reduced
+    system is the null direction `(−D⁺E w, w)` of J, which is projected out of the step, so that a
+    rank-deficient J gives the minimum-norm step, as the dense SVD does. (J's largest singular value is taken
+    as the larger of ‖E‖ and the largest ‖a_j‖: within a factor √2 of it.)
+
+    **Arguments:**
+
+    - `jacobian`: the `BlockArrow`, n blocks of q rows and s shared unknowns.
+    - `r`: the residuals, shape `(n, q)`.
+
+    **Returns:** the step, shape `(n + s,)`.
+    """
+    a, e = jacobian.own, jacobian.shared
+    n, q, s = e.shape
+    if n * q < s:
+        raise ValueError(f"a BlockArrow of {n} blocks of {q} rows cannot determine {s} shared unknowns")
+    norms2 = jnp.sum(a * a, axis=-1)
+    # ‖E‖ from the largest eigenvalue of EᵀE (squaring costs the largest eigenvalue no relative accuracy)
+    largest = jnp.maximum(
+        jnp.sqrt(jnp.max(norms2)), jnp.sqrt(jnp.max(jnp.linalg.eigvalsh(jnp.einsum("jqs,jqt->st", e, e))))
+    )
+    cut = jnp.finfo(r.dtype).eps * max(n * q, n + s) * largest
+    kept = norms2 > cut**2
+    inverse = jnp.where(kept, 1 / jnp.where(kept, norms2, 1.0), 0.0)
+    coupling = jnp.einsum("jq,jqs->js", a, e) * inverse[:, None]  # a_jᵀE_j/‖a_j‖²
+    along = jnp.sum(a * r, axis=-1) * inverse  # a_jᵀr_j/‖a_j‖²
+    reduced = (e - a[..., None] * coupling[:, None, :]).reshape(n * q, s)
+    u, sigma, vt = jnp.linalg.svd(reduced, full_matrices=False)
+    nonzero = sigma > cut
+    coefficients = u.T @ (r - a * along[:, None]).reshape(-1)
+    shared = -vt.T @ jnp.where(nonzero, coefficients / jnp.where(nonzero, sigma, 1.0), 0.0)
+    step = jnp.concatenate([-along - coupling @ shared, shared])
+    # J's null directions (−D⁺E w, w), w a null direction of the reduced system, projected out of the step
+    # (none where the reduced system has full rank: the projection is then by zero)
+    null = jnp.where(nonzero[:, None], 0.0, vt).T
+    basis = jnp.concatenate([-coupling @ null, null])
+    gram = basis.T @ basis + jnp.diag(nonzero.astype(r.dtype))
+    return step - basis @ jnp.linalg.solve(gram, basis.T @ step)
+
+
 # Below this ratio of the Cholesky factor's smallest to largest diagonal entry (about 1/cond(J)) the normal
 # equations lose the step's digits, and a rank-deficient J needs the minimum-norm step: the SVD's.
 _CHOLESKY_MIN_RATIO = 1e-6
 
 
 def _gauss_newton_step(jacobian, r, grad):
-    """The Gauss–Newton step `−J⁺ r`: by the normal equations (a Cholesky factor of JᵀJ, p³/3 flops after the
+    """The Gauss–Newton step `−J⁺ r`: for a `BlockArrow` by `_block_arrow_gauss_newton_step`; for a dense J by
+    the normal equations (a Cholesky factor of JᵀJ, p³/3 flops after the
     m p² of the product) where J is well conditioned, else by `jnp.linalg.lstsq` (an SVD: the minimum-norm step
     of a rank-deficient J, as `lx.SVD`). For a 200-point conic fit (800 × 203) the SVD was 96 ms of each step,
     the normal equations 9 ms."""
+    if isinstance(jacobian, BlockArrow):
+        return _block_arrow_gauss_newton_step(jacobian, r)
     factor = jnp.linalg.cholesky(jacobian.T @ jacobian)
     diagonal = jnp.abs(jnp.diagonal(factor))
     ratio = jnp.min(diagonal) / jnp.maximum(jnp.max(diagonal), tiny(diagonal))
@@ -199,10 +318,11 @@ def _gauss_newton_step(jacobian, r, grad):
 
 def _dogleg_step(jacobian, r, size):
     """optimistix's `DoglegDescent` step for the Gauss–Newton model of ½‖r‖² at the trust region `size`
-    (relative to the Gauss–Newton step's length), and the model's predicted change of the cost."""
+    (relative to the Gauss–Newton step's length), and the model's predicted change of the cost. `jacobian` is
+    dense or a `BlockArrow` (`r` then of shape `(n, q)`)."""
     eps = jnp.finfo(r.dtype).eps
-    grad = jacobian.T @ r
-    curvature = jnp.sum((jacobian @ grad) ** 2)
+    grad = _transpose_mv(jacobian, r)
+    curvature = jnp.sum(_mv(jacobian, grad) ** 2)
     scaling = jnp.where(curvature > eps, jnp.sum(grad**2) / jnp.where(curvature > eps, curvature, 1.0), 0.0)
     cauchy = -scaling * grad
     newton = _gauss_newton_step(jacobian, r, grad)
@@ -220,5 +340,5 @@ def _dogleg_step(jacobian, r, size):
     interpolated = cauchy + jnp.where(a > 0, t - 1, 0.0) * d  # (a = 0: the two steps coincide)
     delta = jnp.where(cauchy_norm > radius, scaled_cauchy * radius, jnp.where(size < 1, interpolated, newton))
     # (in optimistix's form, ½(‖Jδ + r‖² − ‖r‖²))
-    predicted = 0.5 * (jnp.sum((jacobian @ delta + r) ** 2) - jnp.sum(r * r))
+    predicted = 0.5 * (jnp.sum((_mv(jacobian, delta) + r) ** 2) - jnp.sum(r * r))
     return delta, predicted
