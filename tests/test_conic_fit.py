@@ -7,7 +7,9 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
+import optimistix as optx
 import pytest
 
 import jaxmirror as jm
@@ -187,3 +189,20 @@ def test_init_must_be_a_conic():
     camera, mirror, pixels, scene, _ = _data("ellipsoid", True)
     with pytest.raises(_SHAPE_ERRORS, match="init"):
         jm.conic_from_points(camera, pixels, scene, init=(mirror.A, mirror.B, mirror.C))
+
+
+@pytest.mark.parametrize("name", ["ellipsoid", "hyperboloid"])
+def test_block_arrow_dogleg_matches_optimistix(name):
+    """The default dogleg, which steps through the Jacobian's block-arrow structure, against optimistix's own
+    dogleg with a dense SVD solve (through `optx.least_squares`, as an RMS norm makes it), from the same start
+    on noisy data off the axis: the same estimate (both stop within about √eps of the minimum, where rounding
+    in the cost hides what is left)."""
+    camera, mirror, pixels, scene, _ = _data(name, True)
+    noisy = pixels + 0.5 * jax.random.normal(jax.random.key(4), pixels.shape)
+    dense = optx.Dogleg(rtol=1e-10, atol=1e-10, norm=optx.rms_norm, linear_solver=lx.SVD())
+    fits = [
+        jm.conic_from_points(camera, noisy, scene, init=mirror, starts=0, **kwargs)
+        for kwargs in ({}, {"solver": dense})
+    ]
+    np.testing.assert_allclose(_abc(fits[0].conic), _abc(fits[1].conic), rtol=1e-7)
+    np.testing.assert_allclose(fits[0].heights, fits[1].heights, rtol=0, atol=1e-9)
