@@ -1,5 +1,14 @@
 """Experiment scripts: each reproduces a study and writes figures (PNG) and tables (CSV/JSON) to results/."""
 
+import os
+
+# XLA's CPU linear algebra (the conic fits' SVDs among it) calls LAPACK in scipy's OpenBLAS, whose own threads,
+# on top of XLA's, wait on descheduled threads where the cores are shared: the conic fit's 800 × 203 SVD took
+# 0.06-2.3 s with OpenBLAS's default threads at a load of 7 on 2 cores, 6-15 ms with one thread. Set here, before
+# numpy or scipy loads OpenBLAS (a study's imports, or the main job's children, which inherit it); a value the
+# caller set is kept.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 # Every experiment module, in the order of the results page. Each defines `main(argv)`.
 EXPERIMENTS: tuple[str, ...] = (
     "momentum_schemes",

@@ -57,8 +57,9 @@ TRIALS = 50  # --full: the paper-grade run
 # points. The goal cell's ratio to the bound then has a 95 % half-width of about ±0.4 instead of ±0.2.
 DEFAULT_TRIALS, DEFAULT_LARGE_TRIALS = 12, 3
 DEFAULT_NOISE_PX = (0.0, 0.5, 2.0)
-# Trials of the 200-point cells other than the goal's: their least squares (an SVD of an 800 × 203 Jacobian
-# per step) dominates the run time on 2 CPU cores.
+# Trials of the 200-point cells other than the goal's (kept at 5 since their least squares, a dense SVD of an
+# 800 × 203 Jacobian per step before its steps went through the Jacobian's block-arrow structure, dominated the
+# run time on 2 CPU cores: the published spreads are of these counts).
 LARGE_TRIALS = 5
 LARGE = 200
 SUBSET = 10  # points of the least squares' first fit
@@ -157,8 +158,8 @@ def _batched(camera, mirror, scene, clean, radii, noise, sigma):
 
 
 # Camera and mirror are traced, so each scene size compiles once for all four rigs. 200-point scenes run one
-# trial at a time (a vmapped solve runs every trial for as many steps as the slowest, and the per-step SVD
-# does not batch), from a Python loop so that any trial count shares the compilation.
+# trial at a time (a vmapped solve runs every trial for as many steps as the slowest), from a Python loop so
+# that any trial count shares the compilation.
 def _run_trials(camera, mirror, scene, clean, radii, noise, sigma):
     if scene.shape[0] < LARGE:
         out = _batched(camera, mirror, scene, clean, radii, noise, sigma)
