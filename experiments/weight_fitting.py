@@ -14,6 +14,12 @@ Held-out clips are compared at exactly equal numbers of transitions: each metric
 local minima (`top_transitions`, Kovar's rule at the threshold that keeps `count`), at several counts, and
 the mean cost of those transitions is reported with a bootstrap interval of its change against uniform
 weights. The report's hybrid is the uniform point cloud with the report's momentum thresholds as a gate.
+Beside them, a reference that no metric can be on new clips: the transitions' own cost used as the distance
+(`cost itself (reference)`: the held-out pairs nearest under uniform weights, the fitted metrics and the two
+momenta, `REFERENCE_PER_ROW` each per window, are costed; the others are never chosen), by the same rule and
+at the same counts. It is what ranking by the very quantity measured gives under Kovar's rule, not a bound
+(a metric can pick neighbouring transitions that the cost's own local minima merge), and it shows where the
+target lies against what ranking can reach.
 
 Two tests: CMU walks against held-out CMU walks (all 31 joints), and CMU against the Bandai walks, on the 19
 joints both skeletons share (mapped by anatomy, `CMU_TO_BANDAI`), refitted on CMU with only those joints.
@@ -82,6 +88,10 @@ TEMPERATURE = 0.05
 # Components of the low-rank per-joint, per-frame weight (`+ rank 2`), and the blend lengths (frames, up to the
 # window) a fit of the blend length chooses among (`+ blend`, `--full`: each length recosts every candidate).
 RANK, BLENDS = 2, (4, 6, 8, 10)
+# Held-out pairs costed per window and metric for the cost-itself reference (12 at the default size: on CMU the
+# fitted metric's transitions are all among them but at the largest count, and there all but a few).
+REFERENCE_PER_ROW = 12
+REFERENCE = "cost itself (reference)"
 
 
 def variant_options(variant: str) -> dict:
@@ -142,6 +152,27 @@ def bootstrap_change(cost, base, rng, samples=2000):
     a = cost[rng.integers(cost.size, size=(samples, cost.size))].mean(axis=1)
     b = base[rng.integers(base.size, size=(samples, base.size))].mean(axis=1)
     return tuple(float(x) for x in np.quantile(a / b - 1, [0.025, 0.975]))
+
+
+def cost_reference(lib, test, distances, scales) -> np.ndarray:
+    """The transitions' own total cost as a distance: the test pairs nearest under `distances`, costed.
+
+    The pairs nearest under each of `distances` and the two momenta (`REFERENCE_PER_ROW` per window each) are
+    blended and costed; every other pair is `+inf`, never chosen.
+    """
+    db = lib.database
+    block = np.ix_(test, test)
+    matrices = [*distances, np.asarray(db.linear), np.asarray(db.angular)]
+    rows, cols = fitting.nearest_candidates(
+        [d[block] for d in matrices], fitting.costable_pairs(db)[block], per_row=REFERENCE_PER_ROW
+    )
+    index = np.flatnonzero(test)
+    costs, _ = fitting.candidate_costs(
+        lib.motion, db, pairs=(index[rows], index[cols]), feet=lib.feet, body=lib.body
+    )
+    out = np.full(db.point_cloud.shape, np.inf)
+    out[index[rows], index[cols]] = np.asarray(costs.total(scales))
+    return out
 
 
 def evaluate(lib, test, distances, scales, rng, blends=None):
@@ -388,6 +419,12 @@ def main(argv=None):
             )
             if fit.blend_logits is not None:
                 blends[f"fitted ({variant})"] = problem.blend_length(fit)
+        reference = cost_reference(
+            lib, test, [d for name, (d, _) in distances.items() if name != "hybrid (report)"], scales
+        )
+        # Gated by the costed pairs: where they hold fewer minima than a count, it is compared at its own count
+        # (as the hybrid is) and never lowers the others'.
+        distances[REFERENCE] = (reference, np.isfinite(reference))
         for row in evaluate(lib, test, distances, scales, rng, blends):
             table.append(dict(test=test_name, **row))
     advance()
@@ -466,7 +503,11 @@ def main(argv=None):
             f"blend length among {BLENDS} frames with the metric (`blend`: the frames each row's transitions "
             "are blended over). Where the gated hybrid has fewer "
             "candidates than a count, it is compared at its own count against uniform weights at that count "
-            f"(rows `uniform (at ...'s count)`), and the other metrics keep theirs. Size: {size}.",
+            f"(rows `uniform (at ...'s count)`), and the other metrics keep theirs. `{REFERENCE}` is no metric "
+            "but a yardstick: the transitions' own total cost used as the distance (the held-out pairs nearest "
+            f"under uniform weights, the fitted metrics and the momenta, {REFERENCE_PER_ROW} per window each, "
+            "costed; the others never chosen), by the same rule at the same counts: what ranking by the "
+            f"measured quantity itself gives. Size: {size}.",
             "![weights and loss](weights_and_loss.png)",
             _common.markdown_table([{k: r[k] for k in columns} for r in table]),
             "Target (issue 20): at least −20 % against uniform weights on both held-out sets at every count, "
