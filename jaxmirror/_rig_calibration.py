@@ -52,6 +52,8 @@ from ._rig import Pose, Rig, rotation_matrix
 from ._solvers import GEODESIC_H, geodesic_acceleration
 from ._solvers import levenberg_marquardt as _written_out_lm
 
+# The reprojection rounds' limit (`calibrate_rig`): each takes in the observed points seen at the last estimate.
+_ROUNDS = 3
 _LEVENBERG_MARQUARDT = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
 _GROUPS = {
     "conic": ("A", "B", "C"),
@@ -883,19 +885,32 @@ def calibrate_rig(
         lin = _linearise(*jax.lax.stop_gradient((problem, u, pose_u, image_points)), used)
         return u, pose_u, lin, solution.result, solution.stats["num_steps"]
 
-    # Two rounds: the points whose rays miss the nominal mirror (the rim's, on a rig tilted by degrees) are
-    # left out of the first; the second starts from its estimate with every observed point seen there. (The
-    # rim carries most of what the data say about the conic: on a 3° / 5 mm ellipsoid the first round uses
-    # 484 of 540 points, and its spread is 1.3–1.8 times the bound of all 540.) One `lax.scan` over the rounds
-    # traces the solve once.
+    # Rounds: the points whose rays miss the nominal mirror (the rim's, on a rig tilted by degrees) are left out
+    # of the first; the next starts from its estimate with every observed point seen there, until the set of
+    # points stops changing (at most `_ROUNDS` rounds; a set still changing ends `not_visible`). A point a
+    # round lost is not taken in again: at the edge of the mirror's visible sheet a point can be seen at one
+    # estimate and not at the next, and the round with it crawled along that edge to `max_steps`. The rim
+    # carries most of what the data say about the conic: on a 3° / 5 mm ellipsoid the first round uses 484 of
+    # 540 points, and its spread is 1.3–1.8 times the bound of all 540; on an untilted hyperboloid at 0.5 px a
+    # second round's estimate sometimes sees rim points the first did not, which a third takes in. One
+    # `lax.scan` over the rounds, each a `lax.cond`, traces the solve once; a round whose set is unchanged costs
+    # nothing (where reverse mode needs a scan, not a `while_loop`).
     def round_(carry, _):
-        y, used = carry
-        u, pose_u, lin, solver_result, steps = reproject(y, used)
-        return ((u, pose_u), visible & lin.ok), (used, u, pose_u, lin, solver_result, steps)
+        def solve(carry):
+            y, points, _, lost, _, _, steps, _ = carry
+            u, pose_u, lin, solver_result, more = reproject(y, points)
+            lost = lost | (points & ~lin.ok)
+            seen = visible & lin.ok & ~lost
+            return (u, pose_u), seen, points, lost, lin, solver_result, steps + more, jnp.any(seen != points)
 
-    _, rounds = jax.lax.scan(round_, (y0, used), length=2)
-    used, u, pose_u, lin, solver_result = jax.tree.map(lambda a: a[-1], rounds[:5])
-    reprojection_steps = jnp.sum(rounds[5])
+        return jax.lax.cond(carry[-1], solve, lambda carry: carry, carry), None
+
+    shapes = jax.eval_shape(reproject, y0, used)
+    blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes[2:4])
+    first = (y0, used, used, jnp.zeros_like(used), *blank, jnp.asarray(0), jnp.asarray(True))
+    rounds, _ = jax.lax.scan(round_, first, length=_ROUNDS)
+    y, _, used, _, lin, solver_result, reprojection_steps, _ = rounds
+    u, pose_u = y
     theta = scaling.to_physical(u)
     rig = _rebuild(theta, start, names)
     estimated_poses = _poses(problem, pose_u)
