@@ -887,14 +887,15 @@ def calibrate_rig(
 
     # Rounds: the points whose rays miss the nominal mirror (the rim's, on a rig tilted by degrees) are left out
     # of the first; the next starts from its estimate with every observed point seen there, until the set of
-    # points stops changing (at most `_ROUNDS` rounds; a set still changing ends `not_visible`). A point a
+    # points stops changing (at most `_ROUNDS` rounds; a point lost at the last estimate gives `not_visible`). A point a
     # round lost is not taken in again: at the edge of the mirror's visible sheet a point can be seen at one
     # estimate and not at the next, and the round with it crawled along that edge to `max_steps`. The rim
     # carries most of what the data say about the conic: on a 3° / 5 mm ellipsoid the first round uses 484 of
     # 540 points, and its spread is 1.3–1.8 times the bound of all 540; on an untilted hyperboloid at 0.5 px a
     # second round's estimate sometimes sees rim points the first did not, which a third takes in. One
     # `lax.scan` over the rounds, each a `lax.cond`, traces the solve once; a round whose set is unchanged costs
-    # nothing (where reverse mode needs a scan, not a `while_loop`).
+    # nothing outside `vmap` (under it the `cond` is a select, and every round runs), and reverse mode works
+    # through a scan, not through a `while_loop`.
     def round_(carry, _):
         def solve(carry):
             y, points, _, lost, _, _, steps, _ = carry
