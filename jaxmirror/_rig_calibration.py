@@ -512,7 +512,8 @@ def _geodesic_acceleration(problem, measure, damped_solve, lin: _Linearised, y, 
 def _levenberg_marquardt(
     problem: _Problem, y0, observed, used, *, rtol, atol, max_steps, measure=_reprojection
 ):
-    """Levenberg–Marquardt on the reprojection residuals, written out with the block structure: each step
+    """Levenberg–Marquardt on the residuals of `measure` (the reprojection's, or the ray-space stage's
+    `_ray_distances`), written out with the block structure: each step
     linearises once (`_linearise`: one forward-mode pass of one projection of every point) and solves the
     damped normal equations by the Schur complement of the pose blocks (`_damped_solver`). The loop body holds
     the only projection of the solve: a step evaluates the trial point, accepts it (and its linearisation)
