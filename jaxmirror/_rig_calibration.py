@@ -907,9 +907,19 @@ def calibrate_rig(
 
         return jax.lax.cond(carry[-1], solve, lambda carry: carry, carry), None
 
-    shapes = jax.eval_shape(reproject, y0, used)
-    blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes[2:4])
-    first = (y0, used, used, jnp.zeros_like(used), *blank, jnp.asarray(0), jnp.asarray(True))
+    # the carry's linearisation before any round, by shape (tracing `_linearise`, not the whole solve again)
+    shape = jax.eval_shape(lambda y: _linearise(problem, *y, image_points, used), y0)
+    blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shape)
+    first = (
+        y0,
+        used,
+        used,
+        jnp.zeros_like(used),
+        blank,
+        optx.RESULTS.successful,
+        jnp.asarray(0),
+        jnp.asarray(True),
+    )
     rounds, _ = jax.lax.scan(round_, first, length=_ROUNDS)
     y, _, used, _, lin, solver_result, reprojection_steps, _ = rounds
     u, pose_u = y

@@ -104,7 +104,7 @@ def local_minima(
     cols = None if cols is None else jnp.asarray(cols)
     row_ok = {d: _same_block(rows, n, d) for d in (-1, 1)}
     col_ok = {d: _same_block(cols, m, d) for d in (-1, 1)}
-    # Written out once: the comparisons read it at nine offsets, and a `distance` computed in the same jit
+    # Written out once: the neighbour test reads it at several offsets, and a `distance` computed in the same jit
     # was formed at every one.
     bordered = lax.optimization_barrier(jnp.pad(distance, 1, constant_values=jnp.inf))
     return _minima(bordered, row_ok, col_ok)
@@ -337,8 +337,9 @@ def transition_mask(
         halo = jnp.clip(first - 1 + jnp.arange(count + 2), 0, w - 1)
         rows = halo[1:-1]
         s = normalised_distance(*(jnp.take(d, halo, axis=0) for d in distances), thresholds)
-        # Edge columns repeated too, by concatenation: fused after the divisions, a `jnp.pad` ran 5x slower on
-        # XLA's CPU backend than they did. Written out once, as in `local_minima`.
+        # Edge columns repeated too (`mode="edge"`, which JAX builds by concatenation): fused after the
+        # divisions, the constant pad of `local_minima` (`lax.pad`) ran 5x slower on XLA's CPU backend than they
+        # did. Written out once, as in `local_minima`.
         bordered = lax.optimization_barrier(jnp.pad(s, ((0, 0), (1, 1)), mode="edge"))
         # Minima are found on the full matrix and excluded pairs dropped afterwards, so the slope down into
         # the diagonal valley of a clip against itself yields no spurious candidates at the exclusion's edge.
