@@ -185,3 +185,28 @@ def robust_residuals(loss: str, scale, r: Float[Array, "n c"]) -> Float[Array, "
     else:
         factor = jnp.sqrt(jnp.log1p(t) / t)
     return r * jnp.where(small, 1.0 if loss == "huber" else 1.0 - s / 4, factor)[:, None]
+
+
+def computed_once(*arrays):
+    """The arrays (of one shape), computed in one loop.
+
+    XLA's CPU backend gives every elementwise output its own fusion, which recomputes all it needs of the
+    shared terms (a Newton step's Jacobian, three times over for the step's three components; a recovery
+    stage's 3×3 adjugate for each of its 13 coefficients), but fuses the operands of one variadic reduction
+    into one multi-output loop that computes each shared term once. So each array is summed with a zero over a
+    new axis of length 2, all in one `lax.reduce` (exact: `a + 0 = a`, up to the sign of a zero; differentiable).
+
+    **Arguments:**
+
+    - `arrays`: arrays of one shape and dtype.
+
+    **Returns:**
+
+    The same arrays, as a list.
+    """
+    return jax.lax.reduce(
+        [jnp.stack([a, jnp.zeros_like(a)], axis=-1) for a in arrays],
+        [jnp.zeros((), a.dtype) for a in arrays],
+        lambda xs, ys: [a + b for a, b in zip(xs, ys, strict=True)],
+        (arrays[0].ndim,),
+    )

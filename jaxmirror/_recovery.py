@@ -15,7 +15,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._camera import Camera
 from ._flow import savitzky_golay
-from ._misc import check_shape, safe_norm, safe_sqrt, tiny
+from ._misc import check_shape, computed_once, safe_norm, safe_sqrt, tiny
 from ._reflection import bisector
 from ._rk4 import rk4
 
@@ -233,27 +233,35 @@ class _Samples(eqx.Module):
     m_dot: Float[Array, "n 2"]
     scene_points: Float[Array, "n 3"]
 
-    def at_stages(self, steps: int):
-        """The data at every RK4 stage time of `steps` equal steps per interval, as `rk4`'s `inputs`: leading
-        axes `(n - 1, 2 * steps + 1)`. Computed all at once, outside the integration loop."""
-        n = self.taus.shape[0]
-
-        def stencil(a, j):
-            # Node j of each interval's stencil, which straddles the interval where it can (nodes k-1 .. k+2
-            # for t in [τ_k, τ_k+1], k-0 .. k+3 at the start, k-2 .. k+1 at the end): slices, not a gather,
-            # which under a caller's `vmap` XLA would lay out batch-inner and transpose in every consumer.
-            return jnp.concatenate([a[j : j + 1], a[j : j + n - 3], a[n - 4 + j : n - 3 + j]])
-
-        fraction = jnp.arange(2 * steps + 1) / (2 * steps)
-        t = self.taus[:-1, None] + (self.taus[1:] - self.taus[:-1])[:, None] * fraction[None, :]
-        nodes = [stencil(self.taus, j)[:, None] for j in range(4)]
+    def at_stages(self, steps: int, intervals: Int[Array, " k"]):
+        """The data at the RK4 stage times of `steps` equal steps per interval of `intervals` (consecutive
+        indices of intervals `[τ_i, τ_i+1]`, the tail clamped to the last, as `rk4` gives them): leading axes
+        `(k + 1 + k (2 steps − 1), ...)`: first the `k + 1` samples that begin and end the intervals, then
+        each interval's interior stages (stage `j` of interval `i` at `τ_i + j (τ_i+1 − τ_i) / (2 steps)`,
+        `0 < j < 2 steps`), so that what is computed from the data is computed once per distinct time.
+        (`_by_stage` arranges such values as `rk4`'s `inputs`.) The interpolation would reproduce the samples
+        exactly, at a cost."""
+        n, k = self.taus.shape[0], intervals.shape[0]
+        # Each interval's stencil straddles it where it can: nodes i-1 .. i+2 for t in [τ_i, τ_i+1], i .. i+3
+        # at the start, i-2 .. i+1 at the end.
+        first = jnp.clip(intervals - 1, 0, n - 4)
+        start, end = self.taus[intervals], self.taus[intervals + 1]
+        fraction = jnp.arange(1, 2 * steps) / (2 * steps)
+        t = start[:, None] + (end - start)[:, None] * fraction[None, :]
+        nodes = [self.taus[first + j][:, None] for j in range(4)]
         weights = [jnp.ones_like(t) for _ in range(4)]
         for j in range(4):
             for i in range(4):
                 if i != j:
                     weights[j] = weights[j] * (t - nodes[i]) / (nodes[j] - nodes[i])
-        interpolate = lambda a: sum(w[..., None] * stencil(a, j)[:, None] for j, w in enumerate(weights))
-        return interpolate(self.m), interpolate(self.m_dot), interpolate(self.scene_points)
+        # Past the last interval (the clamped tail) the samples are the last one's: any finite data will do.
+        samples = jnp.minimum(intervals[0] + jnp.arange(k + 1), n - 1)
+
+        def at(a):
+            interior = sum(w[..., None] * a[first + j][:, None] for j, w in enumerate(weights))
+            return jnp.concatenate([a[samples], interior.reshape(-1, a.shape[-1])])
+
+        return at(self.m), at(self.m_dot), at(self.scene_points)
 
 
 class RecoveryResult(eqx.Enumeration):
@@ -347,11 +355,11 @@ def _finite_inputs(taus, image_points, scene_points, image_flow, x0, flow_window
 
 
 # The vector fields below split each system into what depends on the image data alone, computed for every
-# RK4 stage at once before the integration (`_stage_coefficients`), and the little that depends on the state.
+# RK4 stage of a chunk of intervals at once (`_stage_coefficients`), and the little that depends on the state.
 # Both are written on scalars (tuples of components), so that every operation is elementwise, over the stage
 # times before the loop and over a caller's batch inside it: XLA fuses them into a few loops, where 3×3
 # products, stacks and vmapped small matrices become a batched dot, a copy or a transpose per operation.
-# Each coefficient reaches the loop as an array of its own, leading axes `(n - 1, 2 steps + 1)`.
+# Each coefficient reaches the loop as an array of its own, leading axes `(chunk, 2 steps + 1)`.
 
 
 def _bisector_direction(x, scene_point, centre):
@@ -421,7 +429,7 @@ def _paper_coefficients(m, m_dot, scene_point, centre, focal):
         pinv = jnp.linalg.pinv(A)
         return jnp.concatenate([(pinv @ B).ravel(), pinv @ phi])
 
-    coefficients = jax.vmap(jax.vmap(at))(jnp.stack(m, axis=-1), jnp.stack(m_dot, axis=-1))
+    coefficients = jax.vmap(at)(jnp.stack(m, axis=-1), jnp.stack(m_dot, axis=-1))
     return tuple(coefficients[..., k] for k in range(coefficients.shape[-1]))
 
 
@@ -432,41 +440,53 @@ _COEFFICIENTS = {
 }
 
 
-def _stage_coefficients(method, data, centre, focal, steps):
-    """The coefficients of `method` at every RK4 stage time: a tuple of arrays `(n - 1, 2 steps + 1)`, `rk4`'s
-    `inputs`."""
+def _stage_coefficients(method, data, centre, focal, steps, intervals):
+    """The coefficients of `method` at every RK4 stage time of `intervals` (as `_Samples.at_stages` takes
+    them): a tuple of arrays `(k, 2 steps + 1)`, `rk4`'s `inputs`."""
     # The interpolated data once, in memory: without the barrier XLA recomputes the interpolation inside
     # each coefficient's loop.
-    m, m_dot, scene_points = jax.lax.optimization_barrier(data.at_stages(steps))
+    m, m_dot, scene_points = jax.lax.optimization_barrier(data.at_stages(steps, intervals))
     split = lambda a: tuple(a[..., k] for k in range(a.shape[-1]))
     # Called on whole arrays, not vmapped over the stage times: under a caller's `vmap` a vmap inside would
     # move the batch axes apart, and XLA would transpose every coefficient array back.
-    return _COEFFICIENTS[method](split(m), split(m_dot), split(scene_points), centre, focal)
+    coefficients = computed_once(
+        *_COEFFICIENTS[method](split(m), split(m_dot), split(scene_points), centre, focal)
+    )
+    return tuple(_by_stage(c, intervals.shape[0], steps) for c in coefficients)
+
+
+def _by_stage(values, k, steps):
+    """Values at the distinct stage times of `k` intervals, ordered as `_Samples.at_stages` gives them, as an
+    array `(k, 2 steps + 1)` of each interval's stages."""
+    ends, interior = values[: k + 1], values[k + 1 :].reshape(k, 2 * steps - 1)
+    return jnp.concatenate([ends[:-1, None], interior, ends[1:, None]], axis=1)
 
 
 def _specular_field(centre):
     def field(t, x, args):
         u = args[1]
-        a, beta, b, ray, p = jnp.stack(u[0:3]), u[3], jnp.stack(u[4:7]), u[7:10], u[10:13]
+        a, beta, b, ray, p = u[0:3], u[3], u[4:7], u[7:10], u[10:13]
+        x = (x[0], x[1], x[2])
         along, height = _dot(ray, x) + beta, x[2] - centre[2]
-        # `y` as a vector, for the result, and its components for the one scalar that needs them: XLA fuses
-        # the division and square roots of `shift` into one loop and the update of the state into another,
-        # where components stacked into the result split a stage into a loop per component.
-        y = a * along + b * height
-        normal = _bisector_direction((x[0], x[1], x[2]), p, centre)
-        shift = _ratio(_dot(normal, (y[0], y[1], y[2])), _dot(normal, ray))
-        return y - jnp.stack(ray) * shift
+        y = tuple(ai * along + bi * height for ai, bi in zip(a, b, strict=True))
+        normal = _bisector_direction(x, p, centre)
+        # `y − Vr ⟨N, y⟩/⟨N, Vr⟩`, a division per component and all in one loop (`computed_once`): a shared
+        # quotient would be a loop of its own and each component another, four per stage where one will do.
+        along_normal, cosine = _dot(normal, y), _dot(normal, ray)
+        return jnp.stack(
+            computed_once(*(yi - _ratio(ri * along_normal, cosine) for yi, ri in zip(y, ray, strict=True)))
+        )
 
     return field
 
 
 def _depth_field(centre):
     def field(t, depth, args):
-        u, depth = args[1], depth[0]
+        u = args[1]
         ray, ray_dot, p = u[0:3], u[3:6], u[6:9]
         x = tuple(c + depth * r for c, r in zip(centre, ray, strict=True))
         normal = _bisector_direction(x, p, centre)
-        return (-depth * _ratio(_dot(normal, ray_dot), _dot(normal, ray)))[None]
+        return -depth * _ratio(_dot(normal, ray_dot), _dot(normal, ray))
 
     return field
 
@@ -484,21 +504,26 @@ def _paper_field(centre):
 _FIELDS = {"specular": _specular_field, "depth": _depth_field, "paper": _paper_field}
 
 
+# Intervals whose stage coefficients are computed at once, inside the integration loop: enough to vectorise
+# them, few enough that under a `vmap` over many curves they stay in cache (held for a whole batch of curves
+# they took 600 MB, and faulting in their pages took longer than the integration).
+_CHUNK = 16
+
+
 def _integrate(method, data: _Samples, x0_aligned, centre, focal, *, steps, checkpoint):
     """Mirror points (camera-aligned frame) at the samples, starting from `x0_aligned` at the first sample."""
     field = _FIELDS[method](tuple(centre[k] for k in range(3)))
     options = {
         "steps": steps,
         "checkpoint": checkpoint,
-        "inputs": _stage_coefficients(method, data, centre, focal, steps),
+        "inputs": lambda intervals: _stage_coefficients(method, data, centre, focal, steps, intervals),
+        "chunk": _CHUNK,
     }
     if method == "depth":
         ray0, _ = camera_ray(data.m[0], data.m_dot[0], focal)
-        depth0 = jnp.dot(x0_aligned - centre, ray0)
-        # A state of shape (1,), not (): the field stacks its result like the other two.
-        depths = rk4(field, depth0[None], data.taus, **options)
+        depths = rk4(field, jnp.dot(x0_aligned - centre, ray0), data.taus, **options)
         rays = jax.vmap(lambda m, md: camera_ray(m, md, focal)[0])(data.m, data.m_dot)
-        return centre[None, :] + depths * rays
+        return centre[None, :] + depths[:, None] * rays
     return rk4(field, x0_aligned, data.taus, **options)
 
 

@@ -25,7 +25,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._camera import Camera
 from ._mirrors import MirrorOfRevolution
-from ._misc import float_array, is_concrete, tiny, unit
+from ._misc import computed_once, float_array, is_concrete, tiny, unit
 
 
 class ProjectionStatus(eqx.Enumeration):
@@ -275,24 +275,10 @@ def _solve3(c0, c1, c2, b):
     form of a few dozen flops, where a batched LAPACK LU of 3 × 3 matrices costs a library call per point. A
     singular `J` gives a non-finite result, which the callers treat as failure."""
     a0, a1, a2 = _cross(c1, c2), _cross(c2, c0), _cross(c0, c1)
-    # Divisions rather than products with 1/det: within `_computed_once` a division with one consumer fuses,
+    # Divisions rather than products with 1/det: within `computed_once` a division with one consumer fuses,
     # where a shared reciprocal would be a fusion of its own, recomputing the Jacobian.
     det = _dot(c0, a0)
     return (_dot(a0, b) / det, _dot(a1, b) / det, _dot(a2, b) / det)
-
-
-def _computed_once(*arrays):
-    """The arrays (of one shape), computed in one loop: XLA's CPU backend gives every elementwise output its
-    own fusion, which recomputes all it needs of the shared terms (a Newton step's Jacobian, three times over
-    for the step's three components, more for the convergence tests), but fuses the operands of one variadic
-    reduction into one multi-output loop that computes each shared term once. So each array is summed with a
-    zero over a new axis of length 2, all in one `lax.reduce` (exact: `a + 0 = a`, up to the sign of a zero)."""
-    return jax.lax.reduce(
-        [jnp.stack([a, jnp.zeros_like(a)], axis=-1) for a in arrays],
-        [jnp.zeros((), a.dtype) for a in arrays],
-        lambda xs, ys: [a + b for a, b in zip(xs, ys, strict=True)],
-        (arrays[0].ndim,),
-    )
 
 
 def _newton_tile(mirror, scene_points, centre, x0, *, rtol, atol, max_steps, damped):
@@ -315,14 +301,14 @@ def _newton_tile(mirror, scene_points, centre, x0, *, rtol, atol, max_steps, dam
             # (JᵀJ + λ diag(JᵀJ)) δ = Jᵀ r; the step is kept only if it lowers ‖r‖, and λ adapts.
             g = [[_dot(u, v) for v in (c0, c1, c2)] for u in (c0, c1, c2)]
             columns = [tuple(g[i][j] * (1 + damping * (i == j)) for i in range(3)) for j in range(3)]
-            dx = _computed_once(*_solve3(*columns, (_dot(c0, r), _dot(c1, r), _dot(c2, r))))
+            dx = computed_once(*_solve3(*columns, (_dot(c0, r), _dot(c1, r), _dot(c2, r))))
             trial = _sub(x, dx)
             r_trial = residual(trial)
             better = _dot(r_trial, r_trial) < _dot(r, r)
             x_new = tuple(jnp.where(better, a, b) for a, b in zip(trial, x, strict=True))
             damping = jnp.where(better, damping / 3, damping * 4)
         else:
-            dx = _computed_once(*_solve3(c0, c1, c2, r))
+            dx = computed_once(*_solve3(c0, c1, c2, r))
             x_new = _sub(x, dx)
         small = functools.reduce(
             jnp.logical_and, [jnp.abs(d) < atol + rtol * jnp.abs(a) for d, a in zip(dx, x_new, strict=True)]

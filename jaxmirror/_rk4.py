@@ -55,7 +55,8 @@ def rk4(
     *,
     steps: int = 1,
     checkpoint: bool = False,
-    inputs: PyTree | None = None,
+    inputs: PyTree | Callable | None = None,
+    chunk: int = 16,
 ) -> PyTree:
     """Integrate `dy/dt = vector_field(t, y, args)` from `ts[0]` with fixed RK4 steps, output at every `ts`.
 
@@ -75,7 +76,12 @@ def rk4(
     - `inputs`: `None`, or a driving input known at the stage times: a pytree whose leaves have leading axes
       `(n - 1, 2 * steps + 1)`, entry `[i, j]` the input at `ts[i] + j h / 2` (`h` the step of interval `i`);
       `vector_field` then receives `(args, u)` with `u` the input at its stage. Inputs read off data by
-      interpolation are best computed this way, all at once, rather than looked up inside the loop.
+      interpolation are best computed this way, many at once, rather than looked up inside the loop. Or a
+      function `inputs(intervals)` of interval indices `(k,)` returning such a pytree with leading axes
+      `(k, 2 * steps + 1)`: it is then called inside the loop for `chunk` intervals at a time, so the inputs
+      are computed vectorised but never held for the whole curve (under a caller's `vmap` over many curves
+      that array would be `n × batch` wide, and its memory traffic would cost more than the integration).
+    - `chunk`: intervals per call of a callable `inputs` (static, `>= 1`); unused otherwise.
 
     **Returns:**
 
@@ -88,20 +94,31 @@ def rk4(
     if ts.ndim != 1 or ts.shape[0] < 1:
         raise ValueError(f"rk4: `ts` must have shape (n,) with n >= 1, got {ts.shape}")
 
-    if inputs is not None:
-        expected = (ts.shape[0] - 1, 2 * steps + 1)
-        for leaf in jtu.tree_leaves(inputs):
-            if leaf.shape[:2] != expected:
-                raise ValueError(f"rk4: `inputs` leaves must have leading axes {expected}, got {leaf.shape}")
+    intervals = ts.shape[0] - 1
+    if callable(inputs):
+        if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
+            raise ValueError(f"rk4: `chunk` must be a positive int, got {chunk!r}")
+        read = inputs
+    else:
+        if inputs is not None:
+            expected = (intervals, 2 * steps + 1)
+            for leaf in jtu.tree_leaves(inputs):
+                if leaf.shape[:2] != expected:
+                    raise ValueError(
+                        f"rk4: `inputs` leaves must have leading axes {expected}, got {leaf.shape}"
+                    )
+        # Inputs already in memory are one chunk, read whole: no gather.
+        chunk = max(intervals, 1)
+        read = lambda index: inputs
 
     def interval(y, xs):
-        (t_start, t_end), u = xs
+        (t_start, t_end), by_stage = xs
         h = (t_end - t_start) / steps
 
         def body(i, y):
             stages = None
-            if u is not None:
-                stages = tuple((args, jtu.tree_map(lambda a, j=j: a[2 * i + j], u)) for j in range(3))
+            if by_stage is not None:
+                stages = tuple((args, jtu.tree_map(lambda a: a[i], u)) for u in by_stage)
             return rk4_step(vector_field, t_start + i * h, y, h, args, stages)
 
         # A single step is called directly: a loop of one iteration still costs a loop's overhead.
@@ -114,5 +131,22 @@ def rk4(
         y_next = interval(y, xs)
         return y_next, y_next
 
-    _, ys = jax.lax.scan(scan_body, y0, ((ts[:-1], ts[1:]), inputs), unroll=_UNROLL)
+    # The last chunk is padded with intervals of zero length at the final time, which leave the state as it
+    # is (finite values and derivatives, unlike data read past the end); their outputs are dropped.
+    chunks = -(-intervals // chunk)
+    padded = jnp.concatenate([ts, jnp.full((chunks * chunk - intervals,), ts[-1], ts.dtype)])
+
+    def chunk_body(y, first):
+        index = first + jnp.arange(chunk)
+        u = read(jnp.minimum(index, max(intervals - 1, 0)))
+        # The inputs of the three stage times of a step as three arrays `(chunk, steps, ...)`: each stage
+        # then reads a contiguous slice, also under a caller's `vmap`, where the stage axis would lie inside
+        # the batch axis and every stage would read every third number (1.6–2× slower over many curves).
+        by_stage = None
+        if u is not None:
+            by_stage = tuple(jtu.tree_map(lambda a, j=j: a[:, j : 2 * steps + j : 2], u) for j in range(3))
+        return jax.lax.scan(scan_body, y, ((padded[index], padded[index + 1]), by_stage), unroll=_UNROLL)
+
+    _, ys = jax.lax.scan(chunk_body, y0, jnp.arange(chunks) * chunk)
+    ys = jtu.tree_map(lambda a: a.reshape((chunks * chunk,) + a.shape[2:])[:intervals], ys)
     return jtu.tree_map(lambda first, rest: jnp.concatenate([first[None], rest], axis=0), y0, ys)

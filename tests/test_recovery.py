@@ -65,6 +65,19 @@ def test_specular_system_recovers_every_mirror_exactly(name, off_axis):
         )
 
 
+@pytest.mark.parametrize("steps", [2, 3])
+def test_several_steps_per_interval_recover_exactly(steps):
+    # Each interval's interior stages are interpolated, its ends read off the samples: a stage out of place
+    # would show as an error of order of the interval, not of the interpolation's 1e-10.
+    camera, mirror = rigs.rig("ellipsoid", off_axis=True)
+    x, scene, m, flow, hit = reflected_scene(camera, mirror, TAUS)
+    for method in ("specular", "depth"):
+        out = jm.recover_curve(
+            camera, TAUS, m, scene, x[0], method=method, image_flow=flow, pixels=False, steps=steps
+        )
+        assert max_relative_error(out.mirror_points, x) < 1e-8, method
+
+
 def test_paper_system_has_rank_two_and_drifts_along_the_rays():
     camera, mirror = rigs.rig("ellipsoid", off_axis=True)
     x, scene, m, flow, _ = reflected_scene(camera, mirror, TAUS)

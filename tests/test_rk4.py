@@ -59,6 +59,39 @@ def test_inputs_at_the_stage_times_match_the_closed_form(steps):
     np.testing.assert_allclose(out, direct, rtol=1e-14)
 
 
+@pytest.mark.parametrize("steps", [1, 2])
+@pytest.mark.parametrize("chunk", [1, 2, 4, 5, 9])
+def test_inputs_read_by_chunks_equal_inputs_in_memory(steps, chunk):
+    # y' = u(t) y + sin(u(t)): five intervals read `chunk` at a time (2 and 4 leave a padded last chunk, 9 is
+    # longer than the curve): the same numbers as the inputs read whole.
+    ts = jnp.array([0.0, 0.1, 0.35, 0.5, 0.9, 1.2])
+    stage_times = ts[:-1, None] + jnp.diff(ts)[:, None] * jnp.arange(2 * steps + 1)[None, :] / (2 * steps)
+    field = lambda t, y, args: args[1] * y + jnp.sin(args[1])
+    table = jnp.cos(3 * stage_times)
+
+    def run(y0, scale, inputs):
+        return rk4(
+            lambda t, y, args: scale * field(t, y, args), y0, ts, steps=steps, inputs=inputs, chunk=chunk
+        )
+
+    expected = run(0.5, 1.0, table)
+    np.testing.assert_array_equal(run(0.5, 1.0, lambda intervals: table[intervals]), expected)
+    # ... jit, vmap and both modes of differentiation agree with the inputs in memory.
+    y0s = jnp.array([0.5, -1.0, 2.0])
+    np.testing.assert_array_equal(
+        jax.jit(jax.vmap(lambda y0: run(y0, 1.0, lambda i: table[i])))(y0s),
+        np.stack([run(y0, 1.0, table) for y0 in y0s]),
+    )
+    for transform in (jax.grad, jax.jacfwd):
+        for argnum in (0, 1):
+            chunked = transform(lambda y0, s: run(y0, s, lambda i: table[i])[-1], argnums=argnum)(0.5, 1.0)
+            whole = transform(lambda y0, s: run(y0, s, table)[-1], argnums=argnum)(0.5, 1.0)
+            np.testing.assert_allclose(chunked, whole, rtol=1e-14)
+    eps = 1e-6
+    fd = (run(0.5, 1.0 + eps, table)[-1] - run(0.5, 1.0 - eps, table)[-1]) / (2 * eps)
+    np.testing.assert_allclose(jax.grad(lambda s: run(0.5, s, lambda i: table[i])[-1])(1.0), fd, rtol=1e-8)
+
+
 @pytest.mark.parametrize("checkpoint", [False, True])
 def test_gradients_match_finite_differences(checkpoint):
     ts = jnp.linspace(0.0, 1.0, 5)
@@ -96,6 +129,8 @@ def test_jit_vmap_and_checkpoint_agree():
 def test_bad_configuration_raises():
     with pytest.raises(ValueError, match="steps"):
         rk4(linear_field, jnp.ones(2), jnp.linspace(0, 1, 3), jnp.asarray(M), steps=0)
+    with pytest.raises(ValueError, match="chunk"):
+        rk4(linear_field, jnp.ones(2), jnp.linspace(0, 1, 3), jnp.asarray(M), inputs=lambda i: None, chunk=0)
     # a TypeError naming `ts` where jaxtyping checks the annotation (as in the tests), else our ValueError
     with pytest.raises((ValueError, TypeError), match="ts"):
         rk4(linear_field, jnp.ones(2), jnp.ones((2, 2)), jnp.asarray(M))
