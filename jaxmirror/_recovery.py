@@ -535,22 +535,29 @@ def _singular_values(a: Float[Array, "n k 3"]) -> Float[Array, "n 3"]:
     LAPACK SVD costs a library call per matrix. As accurate as LAPACK (error a few ulps of the largest
     singular value, so an exact rank deficiency shows as ~1e-16 relative, unlike the eigenvalues of `AᵀA`,
     ~1e-8)."""
-    # Columns as `(k, n)`: each entry a contiguous row over the batch, so the loops vectorise.
-    columns = [a[:, :, j].T for j in range(3)]
-    inner = lambda u, v: sum(u[i] * v[i] for i in range(a.shape[1]))
+    # Columns as lists of `k` entries `(n,)`: each entry a contiguous row over the batch, so the loops vectorise.
+    columns = [[a[:, i, j] for i in range(a.shape[1])] for j in range(3)]
+    inner = lambda u, v: sum(ui * vi for ui, vi in zip(u, v, strict=True))
 
     def rotate(columns, p, q):
         u, v = columns[p], columns[q]
         alpha, beta, gamma = inner(u, u), inner(v, v), inner(u, v)
         # Rotate only where the pair is not yet orthogonal to working precision.
         rotate = jnp.abs(gamma) > 1e-300 + jnp.finfo(a.dtype).eps * jnp.sqrt(alpha * beta)
-        zeta = (beta - alpha) / (2 * jnp.where(rotate, gamma, 1.0))
-        t = jnp.where(zeta >= 0, 1.0, -1.0) / (jnp.abs(zeta) + jnp.sqrt(1 + zeta * zeta))
-        c = jnp.where(rotate, 1 / jnp.sqrt(1 + t * t), 1.0)
-        s = jnp.where(rotate, c * t, 0.0)
+        # The rotation `t = sign(ζ)/(|ζ| + √(1 + ζ²))`, `ζ = d/g`, `c = 1/√(1 + t²)`, `s = c t` (d = β − α,
+        # g = 2γ), written with one quotient: `c = w/√(w² + g²)`, `s = sign(d) g/√(w² + g²)`, `w = |d| +
+        # √(d² + g²)`. XLA keeps each shared quotient or root a loop of its own, so fewer of them, fewer loops.
+        d, g = beta - alpha, 2 * gamma
+        w = jnp.abs(d) + jnp.sqrt(d * d + g * g)
+        scale = 1 / jnp.sqrt(jnp.where(rotate, w * w + g * g, 1.0))
+        c = jnp.where(rotate, w * scale, 1.0)
+        s = jnp.where(rotate, jnp.where(d >= 0, g, -g) * scale, 0.0)
+        rotated = computed_once(
+            *(c * ui - s * vi for ui, vi in zip(u, v, strict=True)),
+            *(s * ui + c * vi for ui, vi in zip(u, v, strict=True)),
+        )
         columns = list(columns)
-        c, s = c[None], s[None]
-        columns[p], columns[q] = c * u - s * v, s * u + c * v
+        columns[p], columns[q] = rotated[: len(u)], rotated[len(u) :]
         return columns
 
     # Quadratic convergence: four sweeps reach working precision for three columns (LAPACK's values to 1.5e-15

@@ -6,6 +6,7 @@ import pytest
 
 import jaxmirror as jm
 from jaxmirror import rigs
+from jaxmirror._recovery import _singular_values
 
 # A misshaped argument raises our ValueError, or, where jaxtyping checks the annotations (as conftest.py
 # arranges), its TypeError; both name the parameter.
@@ -76,6 +77,28 @@ def test_several_steps_per_interval_recover_exactly(steps):
             camera, TAUS, m, scene, x[0], method=method, image_flow=flow, pixels=False, steps=steps
         )
         assert max_relative_error(out.mirror_points, x) < 1e-8, method
+
+
+def test_singular_values_match_lapack():
+    # The diagnostics' one-sided Jacobi against numpy's SVD: random, rank-deficient (exactly, to rounding)
+    # and badly scaled 6×3 matrices, and the corrected system along a recovered curve.
+    rng = np.random.default_rng(3)
+    random = rng.normal(size=(200, 6, 3))
+    deficient = random.copy()
+    deficient[:, :, 2] = deficient[:, :, 0] - 2.0 * deficient[:, :, 1]
+    scaled = random * np.array([1e-6, 1.0, 1e5])[None, None, :]
+    camera, mirror = rigs.rig("ellipsoid", off_axis=True)
+    x, scene, m, flow, _ = reflected_scene(camera, mirror, TAUS)
+    out = recover(camera, TAUS, m, scene, x[0], flow, "specular")
+    centre, focal = camera.rotation.T @ camera.centre, camera.focal_length
+    aligned = lambda v: v @ camera.rotation
+    system = jax.vmap(lambda x, m, md, p: jm.specular_system(x, m, md, p, centre, focal)[0])
+    along_curve = np.asarray(system(aligned(out.mirror_points), m, flow, aligned(scene)))
+    for matrices in (random, deficient, scaled, along_curve):
+        expected = np.linalg.svd(matrices, compute_uv=False)
+        found = np.asarray(_singular_values(jnp.asarray(matrices)))
+        np.testing.assert_allclose(found, expected, rtol=0, atol=5e-15 * float(np.max(expected)))
+    np.testing.assert_allclose(out.singular_values, np.linalg.svd(along_curve, compute_uv=False), rtol=1e-13)
 
 
 def test_paper_system_has_rank_two_and_drifts_along_the_rays():
