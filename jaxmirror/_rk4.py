@@ -81,6 +81,8 @@ def rk4(
       `(k, 2 * steps + 1)`: it is then called inside the loop for `chunk` intervals at a time, so the inputs
       are computed vectorised but never held for the whole curve (under a caller's `vmap` over many curves
       that array would be `n × batch` wide, and its memory traffic would cost more than the integration).
+      The indices are consecutive, `first + arange(chunk)`, those past the last interval clamped to it: the
+      last chunk's extra intervals have length zero and leave the state unchanged.
     - `chunk`: intervals per call of a callable `inputs` (static, `>= 1`); unused otherwise.
 
     **Returns:**
