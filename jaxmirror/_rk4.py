@@ -114,13 +114,13 @@ def rk4(
         read = lambda index: inputs
 
     def interval(y, xs):
-        (t_start, t_end), by_stage = xs
+        (t_start, t_end), u = xs
         h = (t_end - t_start) / steps
 
         def body(i, y):
             stages = None
-            if by_stage is not None:
-                stages = tuple((args, jtu.tree_map(lambda a: a[i], u)) for u in by_stage)
+            if u is not None:
+                stages = tuple((args, jtu.tree_map(lambda a, j=j: a[2 * i + j], u)) for j in range(3))
             return rk4_step(vector_field, t_start + i * h, y, h, args, stages)
 
         # A single step is called directly: a loop of one iteration still costs a loop's overhead.
@@ -141,13 +141,7 @@ def rk4(
     def chunk_body(y, first):
         index = first + jnp.arange(chunk)
         u = read(jnp.minimum(index, max(intervals - 1, 0)))
-        # The inputs of the three stage times of a step as three arrays `(chunk, steps, ...)`: each stage
-        # then reads a contiguous slice, also under a caller's `vmap`, where the stage axis would lie inside
-        # the batch axis and every stage would read every third number (1.6–2× slower over many curves).
-        by_stage = None
-        if u is not None:
-            by_stage = tuple(jtu.tree_map(lambda a, j=j: a[:, j : 2 * steps + j : 2], u) for j in range(3))
-        return jax.lax.scan(scan_body, y, ((padded[index], padded[index + 1]), by_stage), unroll=_UNROLL)
+        return jax.lax.scan(scan_body, y, ((padded[index], padded[index + 1]), u), unroll=_UNROLL)
 
     _, ys = jax.lax.scan(chunk_body, y0, jnp.arange(chunks) * chunk)
     ys = jtu.tree_map(lambda a: a.reshape((chunks * chunk,) + a.shape[2:])[:intervals], ys)
