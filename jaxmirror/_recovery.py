@@ -542,16 +542,17 @@ def _singular_values(a: Float[Array, "n k 3"]) -> Float[Array, "n 3"]:
     def rotate(columns, p, q):
         u, v = columns[p], columns[q]
         alpha, beta, gamma = inner(u, u), inner(v, v), inner(u, v)
-        # Rotate only where the pair is not yet orthogonal to working precision.
-        rotate = jnp.abs(gamma) > 1e-300 + jnp.finfo(a.dtype).eps * jnp.sqrt(alpha * beta)
+        # Rotate only where the pair is not yet orthogonal to working precision, |γ| > ε √(αβ), squared.
+        eps = jnp.finfo(a.dtype).eps
+        rotate = gamma * gamma > eps * eps * alpha * beta
         # The rotation `t = sign(ζ)/(|ζ| + √(1 + ζ²))`, `ζ = d/g`, `c = 1/√(1 + t²)`, `s = c t` (d = β − α,
-        # g = 2γ), written with one quotient: `c = w/√(w² + g²)`, `s = sign(d) g/√(w² + g²)`, `w = |d| +
-        # √(d² + g²)`. XLA keeps each shared quotient or root a loop of its own, so fewer of them, fewer loops.
+        # g = 2γ), written with one root of each kind: with `r = √(d² + g²)`, `c = √(1/2 + |d|/2r)` and
+        # `s = sign(d) g/(2 r c)`. XLA gives each quotient or root shared by several results a loop of its
+        # own, recomputing the column sums, so the fewer of them, the fewer loops.
         d, g = beta - alpha, 2 * gamma
-        w = jnp.abs(d) + jnp.sqrt(d * d + g * g)
-        scale = 1 / jnp.sqrt(jnp.where(rotate, w * w + g * g, 1.0))
-        c = jnp.where(rotate, w * scale, 1.0)
-        s = jnp.where(rotate, jnp.where(d >= 0, g, -g) * scale, 0.0)
+        r = jnp.sqrt(jnp.where(rotate, d * d + g * g, 1.0))
+        c = jnp.where(rotate, jnp.sqrt(0.5 + jnp.abs(d) / (2 * r)), 1.0)
+        s = jnp.where(rotate, jnp.where(d >= 0, g, -g) / (2 * r * c), 0.0)
         rotated = computed_once(
             *(c * ui - s * vi for ui, vi in zip(u, v, strict=True)),
             *(s * ui + c * vi for ui, vi in zip(u, v, strict=True)),
