@@ -52,7 +52,7 @@ from ._distances import (
     _Weights,
 )
 from ._sharding import device_count, map_row_blocks
-from ._transitions import _AFTER, _BEFORE, Thresholds, window_layout
+from ._transitions import _AFTER, _BEFORE, Thresholds, normalised, window_layout
 
 # Per transition: rows (window i) and columns (window j) as concatenated-window indices, then the values.
 _INT_FIELDS = ("i", "j")
@@ -221,16 +221,6 @@ def _halo_tile(gate, ta: _Clip, tb: _Clip, ea: _Extra, eb: _Extra, w: _Weights, 
     return out
 
 
-def _score(d, lin, ang, tau, dt):
-    """`normalised_distance` of one tile: `max_k d_k / τ_k`, an infinite `τ_k` contributing 0, in the
-    distances' precision."""
-    s = jnp.zeros(d.shape, dt)
-    for x, t in zip((d, lin, ang), tau, strict=True):
-        t = t.astype(dt)
-        s = jnp.maximum(s, jnp.where(jnp.isinf(t), 0.0, x / jnp.where(jnp.isinf(t), 1.0, t)))
-    return s
-
-
 # The tie rule of `local_minima` on the transposed matrix, read in the tile's layout: neighbour (di, dj) of the
 # transpose is (dj, di) here.
 _BEFORE_T = tuple((dj, di) for di, dj in _BEFORE)
@@ -365,7 +355,7 @@ def _sparse_rows(
         lin, ang = (t["linear_t"], t["angular_t"]) if transposed else (t["linear"], t["angular"])
         n, m = d.shape[0] - 2, d.shape[1] - 2
         # Materialised: the minima read the score at nine offsets, and fused there it was formed nine times.
-        s = _materialised(r0 >= 0, functools.partial(_score, dt=dt), d, lin, ang, tau)
+        s = _materialised(r0 >= 0, lambda *distances: normalised(distances, tuple(tau)), d, lin, ang)
         allowed, i, j = _allowed(xa, xb, r0, c0, n, m, k, transposed)
         # Materialised too: the picks' keys and the row counts both read it.
         keep = _materialised(

@@ -161,20 +161,21 @@ def normalised_distance(
 
     The normalised distance, shape `(n, m)`; `+inf` where a used distance is `+inf` (an excluded pair).
     """
-    out = jnp.zeros(jnp.shape(point_cloud), jnp.result_type(point_cloud, linear, angular))
-    for d, tau in (
-        (point_cloud, thresholds.point_cloud),
-        (linear, thresholds.linear),
-        (angular, thresholds.angular),
-    ):
-        tau = eqx.error_if(tau, tau <= 0, "Thresholds must be positive")
-        d = jnp.asarray(d)
+    distances = tuple(jnp.asarray(d) for d in (point_cloud, linear, angular))
+    shapes = {d.shape for d in distances}
+    if len(shapes) != 1:
+        raise ValueError(f"normalised_distance: distance matrices differ in shape: {sorted(shapes)}")
+    taus = (thresholds.point_cloud, thresholds.linear, thresholds.angular)
+    return normalised(distances, tuple(eqx.error_if(t, t <= 0, "Thresholds must be positive") for t in taus))
+
+
+def normalised(distances: tuple[Array, ...], taus: tuple[ArrayLike, ...]) -> Array:
+    """`normalised_distance` without its checks, for distances of one shape and scalar thresholds: shared by
+    the dense and sparse paths, so that both give the same numbers bit for bit."""
+    out = jnp.zeros(distances[0].shape, jnp.result_type(*distances))
+    for d, tau in zip(distances, taus, strict=True):
         # Thresholds are applied in the distances' own precision, so that every path gives the same candidates.
-        tau = tau.astype(d.dtype)
-        if d.shape != out.shape:
-            raise ValueError(
-                f"normalised_distance: distance matrices differ in shape: {d.shape} vs {out.shape}"
-            )
+        tau = jnp.asarray(tau).astype(d.dtype)
         # An unused distance (infinite threshold) contributes 0 even where it is +inf: inf / inf would be NaN.
         ratio = jnp.where(jnp.isinf(tau), 0.0, d / jnp.where(jnp.isinf(tau), 1.0, tau))
         out = jnp.maximum(out, ratio)
