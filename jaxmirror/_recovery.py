@@ -528,22 +528,28 @@ def _integrate(method, data: _Samples, x0_aligned, centre, focal, *, steps, chec
 
 
 def _singular_values(a: Float[Array, "n k 3"]) -> Float[Array, "n 3"]:
-    """The singular values of a batch of `k × 3` matrices, descending, by one-sided Jacobi: column rotations
+    """The singular values of a batch of `k × 3` matrices, descending (`_column_singular_values`)."""
+    return _column_singular_values([[a[:, i, j] for i in range(a.shape[1])] for j in range(3)])
+
+
+def _column_singular_values(columns: list[list[Float[Array, " n"]]]) -> Float[Array, "n 3"]:
+    """The singular values of a batch of `k × 3` matrices given by their three columns, each a list of its `k`
+    entries over the batch (each entry a contiguous row, so the loops vectorise), descending, by one-sided
+    Jacobi: column rotations
     that orthogonalise the three columns, whose norms are then the singular values. Elementwise over the
     batch, the column sums written out over the `k` entries (XLA fuses a rotation into three loops, where a
     sum over a matrix axis is a reduction of its own, and a column per entry a loop per entry); a batched
     LAPACK SVD costs a library call per matrix. As accurate as LAPACK (error a few ulps of the largest
     singular value, so an exact rank deficiency shows as ~1e-16 relative, unlike the eigenvalues of `AᵀA`,
     ~1e-8)."""
-    # Columns as lists of `k` entries `(n,)`: each entry a contiguous row over the batch, so the loops vectorise.
-    columns = [[a[:, i, j] for i in range(a.shape[1])] for j in range(3)]
+    dtype = columns[0][0].dtype
     inner = lambda u, v: sum(ui * vi for ui, vi in zip(u, v, strict=True))
 
     def rotate(columns, p, q):
         u, v = columns[p], columns[q]
         alpha, beta, gamma = inner(u, u), inner(v, v), inner(u, v)
         # Rotate only where the pair is not yet orthogonal to working precision, |γ| > ε √(αβ), squared.
-        eps = jnp.finfo(a.dtype).eps
+        eps = jnp.finfo(dtype).eps
         rotate = gamma * gamma > eps * eps * alpha * beta
         # The rotation `t = sign(ζ)/(|ζ| + √(1 + ζ²))`, `ζ = d/g`, `c = 1/√(1 + t²)`, `s = c t` (d = β − α,
         # g = 2γ), written with one root of each kind: with `r = √(d² + g²)`, `c = √(1/2 + |d|/2r)` and
@@ -570,22 +576,47 @@ def _singular_values(a: Float[Array, "n k 3"]) -> Float[Array, "n 3"]:
     return -jnp.sort(-norms, axis=1)
 
 
-def _diagnostics(method, data: _Samples, points, centre, focal, rank_rtol):
-    def at(m, m_dot, scene_point, x):
-        if method == "paper":
-            matrix = paper_system(m, m_dot, centre, focal)[0]
-        else:
-            matrix = specular_system(x, m, m_dot, scene_point, centre, focal)[0]
-        ray, _ = camera_ray(m, m_dot, focal)
-        cosine = jnp.dot(bisector(x, scene_point, centre), ray)
-        return matrix, cosine
+def _specular_rows(m, m_dot, scene_point, x, centre, focal):
+    """Four rows, as triples over the samples, of the Gram matrix of `specular_system`'s block-scaled 6 × 3
+    matrix, and `⟨N, Vr⟩`. Its first block `Vr ⊗ e` (`e = V̇r/‖V̇r‖`) is of rank one, `(Vr/‖Vr‖)(‖Vr‖ e)ᵀ`,
+    so an orthogonal transformation of the rows makes it the one row `‖Vr‖ e` and zeros: the singular values
+    are those of `[‖Vr‖ e; r₄; r₅; N]`, with a third less work than the six rows."""
+    ray, ray_dot = _ray_components(m, m_dot, focal)
+    speed2 = _dot(ray_dot, ray_dot)
+    scale = jnp.sqrt(_dot(ray, ray) / jnp.where(speed2 > 0, speed2, 1.0)) * (speed2 > 0)
+    norm4, norm5 = jnp.sqrt(focal * focal + m[0] * m[0]), jnp.sqrt(focal * focal + m[1] * m[1])
+    zero = jnp.zeros_like(m[0])
+    normal = _bisector_direction(x, scene_point, centre)
+    length = safe_sqrt(_dot(normal, normal))
+    normal = tuple(a / jnp.where(length > 0, length, 1.0) for a in normal)
+    rows = (
+        tuple(scale * a for a in ray_dot),
+        (focal / norm4, zero, -m[0] / norm4),
+        (zero, focal / norm5, -m[1] / norm5),
+        normal,
+    )
+    return rows, _dot(normal, ray)
 
-    matrices, cosine = jax.vmap(at)(data.m, data.m_dot, data.scene_points, jax.lax.stop_gradient(points))
-    sv = _singular_values(jax.lax.stop_gradient(matrices))
+
+def _diagnostics(method, data: _Samples, points, centre, focal, rank_rtol):
+    # Diagnostics carry no derivative.
+    data, points, centre, focal = jax.lax.stop_gradient((data, points, centre, focal))
+    if method == "paper":
+        matrices = jax.vmap(lambda m, m_dot: paper_system(m, m_dot, centre, focal)[0])(data.m, data.m_dot)
+        sv = _singular_values(matrices)
+        ray, _ = _ray_components((data.m[:, 0], data.m[:, 1]), (data.m_dot[:, 0], data.m_dot[:, 1]), focal)
+        normal = jax.vmap(bisector, in_axes=(0, 0, None))(points, data.scene_points, centre)
+        cosine = _dot(tuple(normal[:, k] for k in range(3)), ray)
+    else:
+        split = lambda a: tuple(a[:, k] for k in range(a.shape[1]))
+        rows, cosine = _specular_rows(
+            split(data.m), split(data.m_dot), split(data.scene_points), split(points), tuple(centre), focal
+        )
+        sv = _column_singular_values([[row[j] for row in rows] for j in range(3)])
     rank = jnp.sum(sv > rank_rtol * sv[:, :1], axis=1)
     smallest = sv[:, -1]
     condition = jnp.where(smallest > 0, sv[:, 0] / jnp.where(smallest > 0, smallest, 1.0), jnp.inf)
-    return sv, rank, condition, jax.lax.stop_gradient(cosine)
+    return sv, rank, condition, cosine
 
 
 @eqx.filter_jit
