@@ -510,7 +510,7 @@ def _geodesic_acceleration(problem, measure, damped_solve, lin: _Linearised, y, 
 
 
 def _levenberg_marquardt(
-    problem: _Problem, y0, observed, used, *, rtol, atol, max_steps, measure=_reprojection
+    problem: _Problem, y0, observed, used, *, rtol, atol, max_steps, measure=_reprojection, implicit=True
 ):
     """Levenberg–Marquardt on the residuals of `measure` (the reprojection's, or the ray-space stage's
     `_ray_distances`), written out with the block structure: each step
@@ -527,9 +527,10 @@ def _levenberg_marquardt(
     valley's wall and LM crawls along it (hundreds of accepted steps of a third of the Gauss–Newton step
     each); following the curvature takes a few tens. Termination is optimistix's Cauchy test on the step and
     on the cost (`atol + rtol |·|`, max norm), as in `calibrate_conic`, also met by a trial that rounding
-    makes no better than the point it came from (the point is kept). The solution carries implicit derivatives with
-    respect to the observed pixels through the optimality condition `Jᵀr = 0` (`lax.custom_root`), as
-    optimistix's `ImplicitAdjoint` gives them.
+    makes no better than the point it came from (the point is kept). With `implicit`, the solution carries
+    implicit derivatives with respect to the observed pixels through the optimality condition `Jᵀr = 0`
+    (`lax.custom_root`), as optimistix's `ImplicitAdjoint` gives them; without, none (a start for another
+    solve, whose own derivatives do not depend on it: the rule is then not traced at all).
 
     Returns the rig unknowns, the pose unknowns, the accepted linearisation at the solution, an
     `optx.RESULTS` and the steps taken."""
@@ -600,6 +601,10 @@ def _levenberg_marquardt(
         return accepted, lin, count - 1, converged
 
     y, lin, steps, converged = solve(observed)
+    result = optx.RESULTS.where(converged, optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached)
+    if not implicit:
+        u, pose_u = split(jax.lax.stop_gradient(y))
+        return u, pose_u, lin, result, steps
 
     def optimality(y):
         # Jᵀr from the blocked linearisation (traced once more, where a jax.grad through `_residuals` would
@@ -613,7 +618,6 @@ def _levenberg_marquardt(
         return jnp.linalg.solve(jax.jacfwd(linear)(b), b)
 
     y = jax.lax.custom_root(optimality, jax.lax.stop_gradient(y), lambda _, x: x, tangent_solve)
-    result = optx.RESULTS.where(converged, optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached)
     u, pose_u = split(y)
     return u, pose_u, lin, result, steps
 
@@ -857,6 +861,7 @@ def calibrate_rig(
             atol=solver.atol,
             max_steps=max_steps,
             measure=ray_measure,
+            implicit=False,
         )
         rays = jnp.concatenate([u, pose_u.reshape(-1)])
     else:
