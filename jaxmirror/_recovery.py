@@ -356,8 +356,8 @@ def _finite_inputs(taus, image_points, scene_points, image_flow, x0, flow_window
 
 # The vector fields below split each system into what depends on the image data alone, computed for every
 # RK4 stage of a chunk of intervals at once (`_stage_coefficients`), and the little that depends on the state.
-# Both are written on scalars (tuples of components), so that every operation is elementwise, over the stage
-# times before the loop and over a caller's batch inside it: XLA fuses them into a few loops, where 3×3
+# Both are written on scalars (tuples of components), so that every operation is elementwise, over a chunk's
+# stage times and over a caller's batch: XLA fuses them into a few loops, where 3×3
 # products, stacks and vmapped small matrices become a batched dot, a copy or a transpose per operation.
 # Each coefficient reaches the loop as an array of its own, leading axes `(chunk, 2 steps + 1)`.
 
