@@ -24,6 +24,19 @@ def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+def _rows_times(points: Float[Array, "n 3"], matrix: Float[Array, "3 3"]) -> Float[Array, "n 3"]:
+    """`points @ matrix`, written out: a 3-term sum per entry fuses with what surrounds it, where a dot of
+    inner size 3 is a library call of its own (over a batch of curves, a tenth of the time)."""
+    return sum(points[:, k, None] * matrix[None, k, :] for k in range(3))
+
+
+def _while_true(ok: Bool[Array, " n"]) -> Bool[Array, " n"]:
+    """Whether every entry up to each is true: `cumsum(~ok) == 0` as one reduction and a comparison (a
+    cumulative sum is a reduction per entry on XLA's CPU backend)."""
+    index = jnp.arange(ok.shape[0])
+    return index < jnp.min(jnp.where(ok, ok.shape[0], index))
+
+
 def _ray_components(m, m_dot, focal):
     """`camera_ray` on scalars (or arrays of them, elementwise): `(Vr, V̇r)` as triples."""
     s = jnp.sqrt(m[0] * m[0] + m[1] * m[1] + focal * focal)
@@ -318,7 +331,7 @@ def _metric_data(camera, taus, image_points, scene_points, image_flow, *, pixels
     if pixels:
         image_points = (image_points - camera.principal_point[None, :]) * camera.pixel_pitch
         image_flow = image_flow * camera.pixel_pitch
-    scene_aligned = scene_points @ camera.rotation  # rows: Rᵀ P
+    scene_aligned = _rows_times(scene_points, camera.rotation)  # rows: Rᵀ P
     return _Samples(taus, image_points, image_flow, scene_aligned)
 
 
@@ -335,7 +348,7 @@ def _finite_inputs(taus, image_points, scene_points, image_flow, x0, flow_window
     reach = jnp.minimum(jnp.arange(n) + 2, n - 1)
 
     def hold(a, stand_in=None):
-        keep = (jnp.cumsum(~jnp.all(jnp.isfinite(a), axis=1)) == 0) & start_finite
+        keep = _while_true(jnp.all(jnp.isfinite(a), axis=1)) & start_finite
         last = jnp.maximum(jnp.sum(keep) - 1, 0)
         value = a[last] if stand_in is None else stand_in
         held = jax.lax.stop_gradient(jnp.where(keep[last], value, jnp.zeros_like(value)))
@@ -528,20 +541,14 @@ def _integrate(method, data: _Samples, x0_aligned, centre, focal, *, steps, chec
 
 
 def _singular_values(a: Float[Array, "n k 3"]) -> Float[Array, "n 3"]:
-    """The singular values of a batch of `k × 3` matrices, descending (`_column_singular_values`)."""
-    return _column_singular_values([[a[:, i, j] for i in range(a.shape[1])] for j in range(3)])
-
-
-def _column_singular_values(columns: list[list[Float[Array, " n"]]]) -> Float[Array, "n 3"]:
-    """The singular values of a batch of `k × 3` matrices given by their three columns, each a list of its `k`
-    entries over the batch (each entry a contiguous row, so the loops vectorise), descending, by one-sided
-    Jacobi: column rotations
+    """The singular values of a batch of `k × 3` matrices, descending, by one-sided Jacobi: column rotations
     that orthogonalise the three columns, whose norms are then the singular values. Elementwise over the
-    batch, the column sums written out over the `k` entries (XLA fuses a rotation into three loops, where a
-    sum over a matrix axis is a reduction of its own, and a column per entry a loop per entry); a batched
-    LAPACK SVD costs a library call per matrix. As accurate as LAPACK (error a few ulps of the largest
-    singular value, so an exact rank deficiency shows as ~1e-16 relative, unlike the eigenvalues of `AᵀA`,
-    ~1e-8)."""
+    batch, each column a list of its `k` entries over the batch (each a contiguous row, so the loops
+    vectorise) and the column sums written out (XLA fuses a rotation into three loops, where a sum over a
+    matrix axis is a reduction of its own, and a column per entry a loop per entry); a batched LAPACK SVD
+    costs a library call per matrix. As accurate as LAPACK (error a few ulps of the largest singular value, so
+    an exact rank deficiency shows as ~1e-16 relative, unlike the eigenvalues of `AᵀA`, ~1e-8)."""
+    columns = [[a[:, i, j] for i in range(a.shape[1])] for j in range(3)]
     dtype = columns[0][0].dtype
     inner = lambda u, v: sum(ui * vi for ui, vi in zip(u, v, strict=True))
 
@@ -577,10 +584,10 @@ def _column_singular_values(columns: list[list[Float[Array, " n"]]]) -> Float[Ar
 
 
 def _specular_rows(m, m_dot, scene_point, x, centre, focal):
-    """Four rows, as triples over the samples, of the Gram matrix of `specular_system`'s block-scaled 6 × 3
-    matrix, and `⟨N, Vr⟩`. Its first block `Vr ⊗ e` (`e = V̇r/‖V̇r‖`) is of rank one, `(Vr/‖Vr‖)(‖Vr‖ e)ᵀ`,
-    so an orthogonal transformation of the rows makes it the one row `‖Vr‖ e` and zeros: the singular values
-    are those of `[‖Vr‖ e; r₄; r₅; N]`, with a third less work than the six rows."""
+    """Four rows, as triples over the samples, with the singular values of `specular_system`'s block-scaled
+    6 × 3 matrix; the unit camera ray; and `⟨N, Vr⟩`. Its first block `Vr ⊗ e` (`e = V̇r/‖V̇r‖`) is of rank
+    one, `(Vr/‖Vr‖)(‖Vr‖ e)ᵀ`, so an orthogonal transformation of the rows makes it the one row `‖Vr‖ e` and
+    zeros: the singular values are those of `[‖Vr‖ e; r₄; r₅; N]`."""
     ray, ray_dot = _ray_components(m, m_dot, focal)
     speed2 = _dot(ray_dot, ray_dot)
     scale = jnp.sqrt(_dot(ray, ray) / jnp.where(speed2 > 0, speed2, 1.0)) * (speed2 > 0)
@@ -595,7 +602,41 @@ def _specular_rows(m, m_dot, scene_point, x, centre, focal):
         (zero, focal / norm5, -m[1] / norm5),
         normal,
     )
-    return rows, _dot(normal, ray)
+    return rows, ray, _dot(normal, ray)
+
+
+def _specular_singular_values(rows, ray) -> list[Float[Array, " n"]]:
+    """The singular values of the rows `[‖Vr‖ e; r₄; r₅; N]` of `_specular_rows` in closed form, descending.
+
+    The first three rows are orthogonal to the unit ray `Vr`: in the orthonormal basis `(r₄, Vr × r₄, Vr)`
+    they have no third coordinate, so the Gram matrix is `G = [[P + n nᵀ, n₀ n], [n₀ nᵀ, n₀²]]`, `P` the 2 × 2
+    Gram matrix of the three rows in the plane and `(n, n₀)` the coordinates of `N`. The eigenvalues of `G`
+    from the trigonometric solution of its characteristic cubic are accurate to a few ulps of `‖G‖`: so are
+    the two largest singular values, which the projection rows keep of order one (`r₄`, `r₅` are independent
+    unit vectors). The smallest, zero where the ray grazes the mirror, is taken from the determinant instead,
+    `σ₁σ₂σ₃ = √det G = √det P |n₀|` (the block triangular square root `[[C, 0], [nᵀ, n₀]]`, `CᵀC = P`), so that
+    it is as accurate as LAPACK's (a few ulps of the largest) and an exact zero where `n₀` is. A handful of
+    loops, where the Jacobi sweeps of `_singular_values` took sixty."""
+    cross = lambda u, v: (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+    first = rows[1]
+    second = cross(ray, first)
+    plane = [(_dot(row, first), _dot(row, second)) for row in rows[:3]]
+    p11, p12, p22 = (sum(a[i] * a[j] for a in plane) for i, j in ((0, 0), (0, 1), (1, 1)))
+    n1, n2, n0 = _dot(rows[3], first), _dot(rows[3], second), _dot(rows[3], ray)
+    g11, g22, g33, g12, g13, g23 = p11 + n1 * n1, p22 + n2 * n2, n0 * n0, p12 + n1 * n2, n0 * n1, n0 * n2
+    # The symmetric 3 × 3 eigenvalue problem in closed form (Smith 1961): G = q I + p B, det B = 2 cos 3φ.
+    q = (g11 + g22 + g33) / 3
+    b11, b22, b33 = g11 - q, g22 - q, g33 - q
+    p = jnp.sqrt((b11 * b11 + b22 * b22 + b33 * b33 + 2 * (g12 * g12 + g13 * g13 + g23 * g23)) / 6)
+    det_b = b11 * (b22 * b33 - g23 * g23) - g12 * (g12 * b33 - g23 * g13) + g13 * (g12 * g23 - b22 * g13)
+    cosine = jnp.clip(det_b / (2 * jnp.where(p > 0, p, 1.0) ** 3), -1.0, 1.0)
+    angle = jnp.arccos(cosine) / 3
+    largest = q + 2 * p * jnp.cos(angle)
+    smallest = q + 2 * p * jnp.cos(angle + 2 * jnp.pi / 3)
+    middle = 3 * q - largest - smallest
+    product = largest * middle
+    least = (p11 * p22 - p12 * p12) * g33 / jnp.where(product > 0, product, 1.0)
+    return [safe_sqrt(jnp.maximum(v, 0.0)) for v in (largest, middle, least)]
 
 
 def _diagnostics(method, data: _Samples, points, centre, focal, rank_rtol):
@@ -609,10 +650,12 @@ def _diagnostics(method, data: _Samples, points, centre, focal, rank_rtol):
         cosine = _dot(tuple(normal[:, k] for k in range(3)), ray)
     else:
         split = lambda a: tuple(a[:, k] for k in range(a.shape[1]))
-        rows, cosine = _specular_rows(
+        rows, ray, cosine = _specular_rows(
             split(data.m), split(data.m_dot), split(data.scene_points), split(points), tuple(centre), focal
         )
-        sv = _column_singular_values([[row[j] for row in rows] for j in range(3)])
+        # All in one loop (`computed_once`): each quotient and root shared by several results would be a loop.
+        *sv, cosine = computed_once(*_specular_singular_values(rows, ray), cosine)
+        sv = jnp.stack(sv, axis=1)
     rank = jnp.sum(sv > rank_rtol * sv[:, :1], axis=1)
     smallest = sv[:, -1]
     condition = jnp.where(smallest > 0, sv[:, 0] / jnp.where(smallest > 0, smallest, 1.0), jnp.inf)
@@ -712,9 +755,9 @@ def recover_curve(
     points = _integrate(
         method, data, camera.rotation.T @ x0, centre, focal, steps=steps, checkpoint=checkpoint
     )
-    world = points @ camera.rotation.T
+    world = _rows_times(points, camera.rotation.T)
     # A non-finite point (from finite data) and every later one are not valid; they read as zero.
-    finite = jnp.cumsum(~jnp.all(jnp.isfinite(world), axis=1)) == 0
+    finite = _while_true(jnp.all(jnp.isfinite(world), axis=1))
     valid = valid_input & finite
     result = RecoveryResult.where(
         jnp.all(valid),

@@ -6,7 +6,7 @@ import pytest
 
 import jaxmirror as jm
 from jaxmirror import rigs
-from jaxmirror._recovery import _singular_values
+from jaxmirror._recovery import _singular_values, _specular_rows, _specular_singular_values
 
 # A misshaped argument raises our ValueError, or, where jaxtyping checks the annotations (as conftest.py
 # arranges), its TypeError; both name the parameter.
@@ -99,6 +99,43 @@ def test_singular_values_match_lapack():
         found = np.asarray(_singular_values(jnp.asarray(matrices)))
         np.testing.assert_allclose(found, expected, rtol=0, atol=5e-15 * float(np.max(expected)))
     np.testing.assert_allclose(out.singular_values, np.linalg.svd(along_curve, compute_uv=False), rtol=1e-13)
+
+
+def test_closed_form_singular_values_match_lapack_up_to_grazing():
+    # The corrected system's singular values in closed form (the diagnostics of "specular" and "depth")
+    # against numpy's SVD, at random image points and flows, mirror points on their rays, and scene points
+    # whose reflected ray is swung towards the grazing one (the scene point straight on along the camera ray,
+    # N ⊥ Vr): the smallest singular value goes to zero with the angle, and must stay exact to a few ulps of
+    # the largest, as LAPACK's.
+    rng = np.random.default_rng(5)
+    count = 400
+    centre = np.array([0.01, -0.02, 0.0])
+    m = F * rng.uniform(-0.6, 0.6, size=(count, 2))
+    m_dot = F * rng.normal(size=(count, 2))
+    m_dot[:4] = 0.0  # a stationary image point: no V̇r
+    rays = np.concatenate([m, np.full((count, 1), F)], axis=1)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    x = centre + rng.uniform(0.05, 0.5, size=(count, 1)) * rays
+    angle = 10.0 ** rng.uniform(-12, 0, size=count)
+    side = np.cross(rays, rng.normal(size=(count, 3)))
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    scene = x + rng.uniform(0.1, 1.0, size=(count, 1)) * (
+        np.cos(angle)[:, None] * rays + np.sin(angle)[:, None] * side
+    )
+    split = lambda a: tuple(jnp.asarray(a[:, k]) for k in range(a.shape[1]))
+    rows, ray, cosine = _specular_rows(split(m), split(m_dot), split(scene), split(x), tuple(centre), F)
+    found = np.stack(_specular_singular_values(rows, ray), axis=1)
+    # Against the SVD of the same four rows, at every angle; the normal itself is computed with cancellation
+    # near grazing (its direction to ~ε/angle), differently from `specular_system`'s ...
+    four = np.stack([np.stack(row, axis=1) for row in rows], axis=1)
+    expected = np.linalg.svd(four, compute_uv=False)
+    np.testing.assert_allclose(found, expected, rtol=0, atol=5e-15 * float(np.max(expected)))
+    assert np.min(found[:, 2]) < 1e-9 and np.all(np.diff(found, axis=1) <= 0)
+    # ... against which, away from grazing, all three agree to working precision relative to each.
+    system = jax.vmap(lambda *a: jm.specular_system(*a, jnp.asarray(centre), F)[0])
+    wide = angle > 0.1
+    six = np.asarray(system(x[wide], m[wide], m_dot[wide], scene[wide]))
+    np.testing.assert_allclose(found[wide], np.linalg.svd(six, compute_uv=False), rtol=1e-12)
 
 
 def test_paper_system_has_rank_two_and_drifts_along_the_rays():
