@@ -204,8 +204,11 @@ def computed_once(*arrays):
 
     The same arrays, as a list.
     """
+    # The zeros from `a` itself (`where(True, 0, a)`), so that they share its batch axes and sharding under a
+    # caller's `vmap` of a sharded batch (`zeros_like` would be unbatched, and stacking a sharded array with a
+    # replicated one is refused under explicit sharding).
     return jax.lax.reduce(
-        [jnp.stack([a, jnp.zeros_like(a)], axis=-1) for a in arrays],
+        [jnp.stack([a, jnp.where(True, 0.0, a)], axis=-1) for a in arrays],
         [jnp.zeros((), a.dtype) for a in arrays],
         lambda xs, ys: [a + b for a, b in zip(xs, ys, strict=True)],
         (arrays[0].ndim,),

@@ -342,13 +342,17 @@ def _finite_inputs(taus, image_points, scene_points, image_flow, x0, flow_window
     finite value (the flow by zero: the image point stands still and the integration freezes, finite). A
     mirror point depends on the samples up to two after it (the cubic stencil), and when the flow is estimated
     its image points on as far as the Savitzky–Golay window reaches; those must be finite for it to be valid.
-    The stand-ins carry no derivative (the first `where` of the double-where pattern)."""
+    The stand-ins carry no derivative (the first `where` of the double-where pattern). A non-finite start is
+    replaced by the origin and no sample is valid: the integration then runs over steps of length zero (the
+    returned `times`, all `τ₀`), which leave it where it is, finite. (Held data would serve too, but would make
+    every input depend on the start: under a `vmap` over starts alone, or a batch sharded over devices, the
+    image data would be copied for each start and all that is computed from them computed for each.)"""
     n = taus.shape[0]
     start_finite = jnp.all(jnp.isfinite(x0))
     reach = jnp.minimum(jnp.arange(n) + 2, n - 1)
 
     def hold(a, stand_in=None):
-        keep = _while_true(jnp.all(jnp.isfinite(a), axis=1)) & start_finite
+        keep = _while_true(jnp.all(jnp.isfinite(a), axis=1))
         last = jnp.maximum(jnp.sum(keep) - 1, 0)
         value = a[last] if stand_in is None else stand_in
         held = jax.lax.stop_gradient(jnp.where(keep[last], value, jnp.zeros_like(value)))
@@ -356,15 +360,15 @@ def _finite_inputs(taus, image_points, scene_points, image_flow, x0, flow_window
 
     image_points, keep_image = hold(image_points)
     scene_points, keep_scene = hold(scene_points)
-    valid = keep_scene[reach]
+    valid = keep_scene[reach] & start_finite
     if image_flow is None:
         valid = valid & keep_image[jnp.clip(reach - flow_window // 2, 0, n - flow_window) + flow_window - 1]
     else:
         image_flow, keep_flow = hold(image_flow, jnp.zeros_like(image_flow[0]))
         valid = valid & keep_image[reach] & keep_flow[reach]
-    # A non-finite start: the stand-in is the origin, the data all held.
     x0 = jnp.where(start_finite, x0, jnp.zeros_like(x0))
-    return image_points, scene_points, image_flow, x0, valid
+    times = jnp.where(start_finite, taus, taus[0])
+    return image_points, scene_points, image_flow, x0, times, valid
 
 
 # The vector fields below split each system into what depends on the image data alone, computed for every
@@ -390,8 +394,9 @@ def _ratio(a, b):
     return a / jnp.where(b != 0, b, 1.0)
 
 
-def _specular_coefficients(m, m_dot, scene_point, centre, focal):
-    """The state-independent parts of the corrected system in closed form, 13 numbers `(a, β, b, Vr, P)`.
+def _specular_coefficients(m, m_dot, centre, focal):
+    """The state-independent parts of the corrected system in closed form, 10 numbers `(a, β, b, Vr)` (the
+    scene point `P` follows them, `_stage_coefficients`).
 
     The block-scaled rows of `specular_system` without the tangency row are `S A`, whose null vector is `Vr`;
     its normal equations `G₀ ẋ = K x + k` have `G₀ = ‖Vr‖² e eᵀ + r₄r₄ᵀ + r₅r₅ᵀ` (`e = V̇r/‖V̇r‖`, `r₄, r₅` the
@@ -424,18 +429,17 @@ def _specular_coefficients(m, m_dot, scene_point, centre, focal):
     inverse_det = 1 / _dot(h[0], adjugate[0])
     a = tuple(_dot(row, ray_dot) * inverse_det for row in adjugate)
     b = tuple(_dot(row, q) * inverse_det for row in adjugate)
-    return (*a, beta, *b, *ray, *scene_point)
+    return (*a, beta, *b, *ray)
 
 
-def _depth_coefficients(m, m_dot, scene_point, centre, focal):
-    """`(Vr, V̇r, P)`, 9 numbers: what `depth_velocity` needs besides the depth."""
+def _depth_coefficients(m, m_dot, centre, focal):
+    """`(Vr, V̇r)`, 6 numbers: what `depth_velocity` needs besides the depth and the scene point."""
     ray, ray_dot = _ray_components(m, m_dot, focal)
-    return (*ray, *ray_dot, *scene_point)
+    return (*ray, *ray_dot)
 
 
-def _paper_coefficients(m, m_dot, scene_point, centre, focal):
+def _paper_coefficients(m, m_dot, centre, focal):
     """`(A⁺B, A⁺φ)`, 12 numbers: the paper's step [12] is the linear field `ẋ = A⁺B x + A⁺φ`."""
-    del scene_point
 
     def at(m, m_dot):
         A, B, phi = paper_system(m, m_dot, centre, focal)
@@ -455,17 +459,17 @@ _COEFFICIENTS = {
 
 def _stage_coefficients(method, data, centre, focal, steps, intervals):
     """The coefficients of `method` at every RK4 stage time of `intervals` (as `_Samples.at_stages` takes
-    them): a tuple of arrays `(k, 2 steps + 1)`, `rk4`'s `inputs`."""
+    them), then the scene point: a tuple of arrays `(k, 2 steps + 1)`, `rk4`'s `inputs`. The coefficients
+    depend on the image data alone: where those are shared by a batch of curves (a `vmap` over starts or
+    scene points) they are computed once for all of them."""
     # The interpolated data once, in memory: without the barrier XLA recomputes the interpolation inside
     # each coefficient's loop.
     m, m_dot, scene_points = jax.lax.optimization_barrier(data.at_stages(steps, intervals))
     split = lambda a: tuple(a[..., k] for k in range(a.shape[-1]))
     # Called on whole arrays, not vmapped over the stage times: under a caller's `vmap` a vmap inside would
     # move the batch axes apart, and XLA would transpose every coefficient array back.
-    coefficients = computed_once(
-        *_COEFFICIENTS[method](split(m), split(m_dot), split(scene_points), centre, focal)
-    )
-    return tuple(_by_stage(c, intervals.shape[0], steps) for c in coefficients)
+    coefficients = computed_once(*_COEFFICIENTS[method](split(m), split(m_dot), centre, focal))
+    return tuple(_by_stage(c, intervals.shape[0], steps) for c in (*coefficients, *split(scene_points)))
 
 
 def _by_stage(values, k, steps):
@@ -523,8 +527,10 @@ _FIELDS = {"specular": _specular_field, "depth": _depth_field, "paper": _paper_f
 _CHUNK = 16
 
 
-def _integrate(method, data: _Samples, x0_aligned, centre, focal, *, steps, checkpoint):
-    """Mirror points (camera-aligned frame) at the samples, starting from `x0_aligned` at the first sample."""
+def _integrate(method, data: _Samples, x0_aligned, times, centre, focal, *, steps, checkpoint):
+    """Mirror points (camera-aligned frame) at the samples, starting from `x0_aligned` at the first sample:
+    the steps go from `times[i]` to `times[i + 1]` (the samples' τ, or zero-length steps, `_finite_inputs`),
+    the data are read at the samples' own τ."""
     field = _FIELDS[method](tuple(centre[k] for k in range(3)))
     options = {
         "steps": steps,
@@ -534,10 +540,10 @@ def _integrate(method, data: _Samples, x0_aligned, centre, focal, *, steps, chec
     }
     if method == "depth":
         ray0, _ = camera_ray(data.m[0], data.m_dot[0], focal)
-        depths = rk4(field, jnp.dot(x0_aligned - centre, ray0), data.taus, **options)
+        depths = rk4(field, jnp.dot(x0_aligned - centre, ray0), times, **options)
         rays = jax.vmap(lambda m, md: camera_ray(m, md, focal)[0])(data.m, data.m_dot)
         return centre[None, :] + depths[:, None] * rays
-    return rk4(field, x0_aligned, data.taus, **options)
+    return rk4(field, x0_aligned, times, **options)
 
 
 def _singular_values(a: Float[Array, "n k 3"]) -> Float[Array, "n 3"]:
@@ -737,7 +743,7 @@ def recover_curve(
     )
     if image_flow is None and not (isinstance(flow_window, int) and 0 < flow_window <= n):
         raise ValueError(f"recover_curve: `flow_window` must be an int in [1, {n}], got {flow_window!r}")
-    image_points, scene_points, image_flow, x0, valid_input = _finite_inputs(
+    image_points, scene_points, image_flow, x0, times, valid_input = _finite_inputs(
         taus, image_points, scene_points, image_flow, x0, flow_window
     )
     data = _metric_data(
@@ -752,9 +758,8 @@ def recover_curve(
     )
     centre = camera.rotation.T @ camera.centre
     focal = camera.focal_length
-    points = _integrate(
-        method, data, camera.rotation.T @ x0, centre, focal, steps=steps, checkpoint=checkpoint
-    )
+    x0_aligned = _rows_times(x0[None], camera.rotation)[0]  # Rᵀ x0
+    points = _integrate(method, data, x0_aligned, times, centre, focal, steps=steps, checkpoint=checkpoint)
     world = _rows_times(points, camera.rotation.T)
     # A non-finite point (from finite data) and every later one are not valid; they read as zero.
     finite = _while_true(jnp.all(jnp.isfinite(world), axis=1))

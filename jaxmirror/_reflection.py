@@ -329,15 +329,10 @@ def _newton_tile(mirror, scene_points, centre, x0, *, rtol, atol, max_steps, dam
         _, converged, failed, _, _, k = state
         return jnp.any(~converged & ~failed) & (k < max_steps)
 
-    false = jnp.zeros(zero.shape, bool)
-    init = (
-        x0,
-        false,
-        false,
-        jnp.zeros(zero.shape, int),
-        jnp.full(zero.shape, 1e-3, zero.dtype),
-        jnp.array(0),
-    )
+    # The carry made from `x0` (`*_like`), so that under `shard_map` it varies over the devices as the
+    # outputs of a step do.
+    false = jnp.zeros_like(zero, bool)
+    init = (x0, false, false, jnp.zeros_like(zero, int), jnp.full_like(zero, 1e-3), jnp.array(0))
     x, converged, _, steps, _, _ = jax.lax.while_loop(keep_going, step, init)
     x = jnp.stack(x, axis=-1)
     converged = converged & jnp.all(jnp.isfinite(x), axis=-1)
