@@ -343,10 +343,11 @@ def _finite_inputs(taus, image_points, scene_points, image_flow, x0, flow_window
     mirror point depends on the samples up to two after it (the cubic stencil), and when the flow is estimated
     its image points on as far as the Savitzky–Golay window reaches; those must be finite for it to be valid.
     The stand-ins carry no derivative (the first `where` of the double-where pattern). A non-finite start is
-    replaced by the origin and no sample is valid: the integration then runs over steps of length zero (the
-    returned `times`, all `τ₀`), which leave it where it is, finite. (Held data would serve too, but would make
-    every input depend on the start: under a `vmap` over starts alone, or a batch sharded over devices, the
-    image data would be copied for each start and all that is computed from them computed for each.)"""
+    replaced by the origin and no sample is valid: the returned `moving` is then 0, and the fields, scaled by
+    it, leave the state where it is, finite. (Held data would serve too, but would make every input depend on
+    the start: under a `vmap` over starts, or a batch sharded over devices, the image data would be copied for
+    each start and all that is computed from them computed for each; zero-length steps, the times for each,
+    cost a fifth of a batch's time.)"""
     n = taus.shape[0]
     start_finite = jnp.all(jnp.isfinite(x0))
     reach = jnp.minimum(jnp.arange(n) + 2, n - 1)
@@ -367,8 +368,7 @@ def _finite_inputs(taus, image_points, scene_points, image_flow, x0, flow_window
         image_flow, keep_flow = hold(image_flow, jnp.zeros_like(image_flow[0]))
         valid = valid & keep_image[reach] & keep_flow[reach]
     x0 = jnp.where(start_finite, x0, jnp.zeros_like(x0))
-    times = jnp.where(start_finite, taus, taus[0])
-    return image_points, scene_points, image_flow, x0, times, valid
+    return image_points, scene_points, image_flow, x0, start_finite.astype(x0.dtype), valid
 
 
 # The vector fields below split each system into what depends on the image data alone, computed for every
@@ -479,9 +479,12 @@ def _by_stage(values, k, steps):
     return jnp.concatenate([ends[:-1, None], interior, ends[1:, None]], axis=1)
 
 
+# Each field is scaled by `args[0]`, `moving`: 1, or 0 where the start was not finite (`_finite_inputs`).
+
+
 def _specular_field(centre):
     def field(t, x, args):
-        u = args[1]
+        moving, u = args
         a, beta, b, ray, p = u[0:3], u[3], u[4:7], u[7:10], u[10:13]
         x = (x[0], x[1], x[2])
         along, height = _dot(ray, x) + beta, x[2] - centre[2]
@@ -491,7 +494,9 @@ def _specular_field(centre):
         # quotient would be a loop of its own and each component another, four per stage where one will do.
         along_normal, cosine = _dot(normal, y), _dot(normal, ray)
         return jnp.stack(
-            computed_once(*(yi - _ratio(ri * along_normal, cosine) for yi, ri in zip(y, ray, strict=True)))
+            computed_once(
+                *(moving * (yi - _ratio(ri * along_normal, cosine)) for yi, ri in zip(y, ray, strict=True))
+            )
         )
 
     return field
@@ -499,20 +504,23 @@ def _specular_field(centre):
 
 def _depth_field(centre):
     def field(t, depth, args):
-        u = args[1]
+        moving, u = args
         ray, ray_dot, p = u[0:3], u[3:6], u[6:9]
         x = tuple(c + depth * r for c, r in zip(centre, ray, strict=True))
         normal = _bisector_direction(x, p, centre)
-        return -depth * _ratio(_dot(normal, ray_dot), _dot(normal, ray))
+        return -moving * depth * _ratio(_dot(normal, ray_dot), _dot(normal, ray))
 
     return field
 
 
 def _paper_field(centre):
     def field(t, x, args):
-        u = args[1]
+        moving, u = args
         return jnp.stack(
-            [u[3 * i] * x[0] + u[3 * i + 1] * x[1] + u[3 * i + 2] * x[2] + u[9 + i] for i in range(3)]
+            [
+                moving * (u[3 * i] * x[0] + u[3 * i + 1] * x[1] + u[3 * i + 2] * x[2] + u[9 + i])
+                for i in range(3)
+            ]
         )
 
     return field
@@ -527,10 +535,9 @@ _FIELDS = {"specular": _specular_field, "depth": _depth_field, "paper": _paper_f
 _CHUNK = 16
 
 
-def _integrate(method, data: _Samples, x0_aligned, times, centre, focal, *, steps, checkpoint):
-    """Mirror points (camera-aligned frame) at the samples, starting from `x0_aligned` at the first sample:
-    the steps go from `times[i]` to `times[i + 1]` (the samples' τ, or zero-length steps, `_finite_inputs`),
-    the data are read at the samples' own τ."""
+def _integrate(method, data: _Samples, x0_aligned, moving, centre, focal, *, steps, checkpoint):
+    """Mirror points (camera-aligned frame) at the samples, starting from `x0_aligned` at the first sample,
+    the field scaled by `moving` (`_finite_inputs`)."""
     field = _FIELDS[method](tuple(centre[k] for k in range(3)))
     options = {
         "steps": steps,
@@ -540,10 +547,10 @@ def _integrate(method, data: _Samples, x0_aligned, times, centre, focal, *, step
     }
     if method == "depth":
         ray0, _ = camera_ray(data.m[0], data.m_dot[0], focal)
-        depths = rk4(field, jnp.dot(x0_aligned - centre, ray0), times, **options)
+        depths = rk4(field, jnp.dot(x0_aligned - centre, ray0), data.taus, moving, **options)
         rays = jax.vmap(lambda m, md: camera_ray(m, md, focal)[0])(data.m, data.m_dot)
         return centre[None, :] + depths[:, None] * rays
-    return rk4(field, x0_aligned, times, **options)
+    return rk4(field, x0_aligned, data.taus, moving, **options)
 
 
 def _singular_values(a: Float[Array, "n k 3"]) -> Float[Array, "n 3"]:
@@ -743,7 +750,7 @@ def recover_curve(
     )
     if image_flow is None and not (isinstance(flow_window, int) and 0 < flow_window <= n):
         raise ValueError(f"recover_curve: `flow_window` must be an int in [1, {n}], got {flow_window!r}")
-    image_points, scene_points, image_flow, x0, times, valid_input = _finite_inputs(
+    image_points, scene_points, image_flow, x0, moving, valid_input = _finite_inputs(
         taus, image_points, scene_points, image_flow, x0, flow_window
     )
     data = _metric_data(
@@ -759,7 +766,7 @@ def recover_curve(
     centre = camera.rotation.T @ camera.centre
     focal = camera.focal_length
     x0_aligned = _rows_times(x0[None], camera.rotation)[0]  # Rᵀ x0
-    points = _integrate(method, data, x0_aligned, times, centre, focal, steps=steps, checkpoint=checkpoint)
+    points = _integrate(method, data, x0_aligned, moving, centre, focal, steps=steps, checkpoint=checkpoint)
     world = _rows_times(points, camera.rotation.T)
     # A non-finite point (from finite data) and every later one are not valid; they read as zero.
     finite = _while_true(jnp.all(jnp.isfinite(world), axis=1))
