@@ -20,6 +20,22 @@ def best_time(fn: Callable[[], object], *, repeats: int = 5, min_seconds: float 
     return best
 
 
+def interleaved_best(fns: dict[str, Callable[[], object]], *, seconds: float = 2.0) -> dict[str, float]:
+    """Best wall time of each `fn()` (after a warm-up call each), the calls taken in turn until `seconds` have
+    passed: every function sees the same phases of a shared machine's drifting speed, so the ratios of the
+    best times do not depend on which ran in a fast phase."""
+    for fn in fns.values():
+        jax.block_until_ready(fn())
+    best = dict.fromkeys(fns, float("inf"))
+    stop = time.perf_counter() + seconds
+    while time.perf_counter() < stop:
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            jax.block_until_ready(fn())
+            best[name] = min(best[name], time.perf_counter() - start)
+    return best
+
+
 def timed(fn: Callable[[], object], *, repeats: int = 5) -> tuple[float, float, float]:
     """`(first, best, worst)` wall times of `fn()` in seconds: the first call (compilation included) and the
     best and worst of `repeats` further calls. `first - best` is about the compile time."""

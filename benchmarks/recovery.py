@@ -5,10 +5,13 @@
 (specular) system and its scalar depth form with fixed-step RK4 (`recover_curve`, jitted; timed after
 compilation, with diagnostics off and on). The reference is scipy's adaptive RK45 (`rtol=1e-10`) on the same 6×3
 least-squares ODE written in numpy, with the sampled data read by scipy cubic splines, output at the same τ.
-Then 1000 curves at once with `vmap` against the per-curve JAX loop and the per-curve scipy time.
+Then 1000 curves at once with `vmap` against the per-curve JAX loop and the per-curve scipy time: curves that
+share one image curve (the scene points and starts differ: what is computed from the image data is computed
+once for all), and curves with image points of their own.
 """
 
 import argparse
+import time
 
 import equinox as eqx
 import jax
@@ -18,7 +21,7 @@ import scipy.integrate
 import scipy.interpolate
 
 import jaxmirror as jm
-from benchmarks._timing import best_time, print_table, timed
+from benchmarks._timing import best_time, interleaved_best, print_table, timed
 from jaxmirror import rigs
 
 
@@ -80,9 +83,17 @@ def main(argv=None):
     m, flow, scene, truth = side.image_points, side.image_flow, side.scene_points, side.mirror_points
     x0 = truth[0]
 
-    def recover(method, scene, x0, diagnostics=False):
+    def recover(method, scene, x0, diagnostics=False, image_points=m):
         out = jm.recover_curve(
-            camera, taus, m, scene, x0, method=method, image_flow=flow, pixels=False, diagnostics=diagnostics
+            camera,
+            taus,
+            image_points,
+            scene,
+            x0,
+            method=method,
+            image_flow=flow,
+            pixels=False,
+            diagnostics=diagnostics,
         )
         return out.mirror_points if not diagnostics else (out.mirror_points, out.singular_values)
 
@@ -95,24 +106,26 @@ def main(argv=None):
         np.max(np.linalg.norm(np.asarray(x) - truth, axis=1) / np.linalg.norm(truth, axis=1))
     )
 
-    rows = []
-    scipy_seconds = best_time(lambda: scipy_recover(camera, taus, m, flow, scene, x0)[0], repeats=3)
-    scipy_points, nfev = scipy_recover(camera, taus, m, flow, scene, x0)
-    rows.append((f"scipy solve_ivp RK45, 1 curve x {n}", scipy_seconds))
+    scipy_label = f"scipy solve_ivp RK45, 1 curve x {n}"
+    calls = {scipy_label: lambda: scipy_recover(camera, taus, m, flow, scene, x0)[0]}
     compile_lines = []
     for (method, diagnostics), fn in one.items():
-        first, best, worst = timed(lambda fn=fn: fn(scene, x0), repeats=20)
         label = f"jax RK4 {method}, diagnostics {'on' if diagnostics else 'off'}, 1 curve x {n}"
-        rows.append((label, best))
-        compile_lines.append(
-            f"  {label}: compile+first {first:.2f} s, runs {best * 1e3:.2f}-{worst * 1e3:.2f} ms"
-        )
+        start = time.perf_counter()
+        jax.block_until_ready(fn(scene, x0))
+        compile_lines.append(f"  {label}: compile+first {time.perf_counter() - start:.2f} s")
+        calls[label] = lambda fn=fn: fn(scene, x0)
+    # Taken in turn over the same seconds, so that the machine's drifting speed does not favour either side.
+    best = interleaved_best(calls, seconds=1.0 if args.quick else 4.0)
+    rows = list(best.items())
+    scipy_seconds = best[scipy_label]
+    scipy_points, nfev = scipy_recover(camera, taus, m, flow, scene, x0)
     print(
         f"one curve of {n} samples (max relative error: scipy {error(scipy_points):.1e} with {nfev} RHS calls,"
         f" specular {error(one['specular', False](scene, x0)):.1e}, depth {error(one['depth', False](scene, x0)):.1e})"
     )
     print("\n".join(compile_lines))
-    print_table(rows, reference=rows[0][0])
+    print_table(rows, reference=scipy_label)
 
     # A batch: the scene points slid along their reflected rays (same mirror points), starts perturbed.
     scales = jnp.linspace(0.5, 2.0, batch)
@@ -124,13 +137,21 @@ def main(argv=None):
     some = list(zip(scenes[:sample], starts[:sample], strict=True))
     loop_seconds = best_time(lambda: [specular(s, x) for s, x in some], repeats=2) * batch / sample
     first, vmap_best, vmap_worst = timed(lambda: batched(scenes, starts), repeats=3)
+    # The same curves, each with image points of its own (moved by a hair): nothing computed from the image
+    # data is shared, as in a batch of noisy trials.
+    images = m[None] * (1.0 + 1e-9 * jnp.cos(jnp.arange(batch, dtype=float)))[:, None, None]
+    own = eqx.filter_jit(jax.vmap(lambda i, s, x: recover("specular", s, x, image_points=i)))
+    own_first, own_best, own_worst = timed(lambda: own(images, scenes, starts), repeats=3)
     rows = [
         (f"scipy solve_ivp, {batch} curves (extrapolated)", scipy_seconds * batch),
         (f"jax RK4 specular, loop of {batch} (extrapolated)", loop_seconds),
-        (f"jax RK4 specular, vmap over {batch}", vmap_best),
+        (f"jax RK4 specular, vmap over {batch} (one image curve)", vmap_best),
+        (f"jax RK4 specular, vmap over {batch} (image curves of their own)", own_best),
     ]
     print(
-        f"\n{batch} curves of {n} samples (vmap: compile+first {first:.2f} s, runs {vmap_best:.3f}-{vmap_worst:.3f} s)"
+        f"\n{batch} curves of {n} samples (vmap, one image curve: compile+first {first:.2f} s, runs"
+        f" {vmap_best:.3f}-{vmap_worst:.3f} s; image curves of their own: compile+first {own_first:.2f} s, runs"
+        f" {own_best:.3f}-{own_worst:.3f} s)"
     )
     print_table(rows, reference=rows[0][0])
 
