@@ -597,10 +597,10 @@ def _singular_values(a: Float[Array, "n k 3"]) -> Float[Array, "n 3"]:
 
 
 def _specular_rows(m, m_dot, scene_point, x, centre, focal):
-    """Four rows, as triples over the samples, with the singular values of `specular_system`'s block-scaled
-    6 × 3 matrix; the unit camera ray; and `⟨N, Vr⟩`. Its first block `Vr ⊗ e` (`e = V̇r/‖V̇r‖`) is of rank
-    one, `(Vr/‖Vr‖)(‖Vr‖ e)ᵀ`, so an orthogonal transformation of the rows makes it the one row `‖Vr‖ e` and
-    zeros: the singular values are those of `[‖Vr‖ e; r₄; r₅; N]`."""
+    """Four rows, as triples over the samples, whose singular values are those of `specular_system`'s
+    block-scaled 6 × 3 matrix; the unit camera ray; and `⟨N, Vr⟩`. The matrix's first block `Vr ⊗ e`
+    (`e = V̇r/‖V̇r‖`) is of rank one, `(Vr/‖Vr‖)(‖Vr‖ e)ᵀ`, so an orthogonal transformation of the rows makes
+    it the one row `‖Vr‖ e` and zeros: the singular values are those of `[‖Vr‖ e; r₄; r₅; N]`."""
     ray, ray_dot = _ray_components(m, m_dot, focal)
     speed2 = _dot(ray_dot, ray_dot)
     scale = jnp.sqrt(_dot(ray, ray) / jnp.where(speed2 > 0, speed2, 1.0)) * (speed2 > 0)
