@@ -20,19 +20,28 @@ def best_time(fn: Callable[[], object], *, repeats: int = 5, min_seconds: float 
     return best
 
 
-def interleaved_best(fns: dict[str, Callable[[], object]], *, seconds: float = 2.0) -> dict[str, float]:
-    """Best wall time of each `fn()` (after a warm-up call each), the calls taken in turn until `seconds` have
-    passed: every function sees the same phases of a shared machine's drifting speed, so the ratios of the
-    best times do not depend on which ran in a fast phase."""
+def interleaved_best(
+    fns: dict[str, Callable[[], object]], *, seconds: float = 2.0, burst: float = 0.02
+) -> dict[str, float]:
+    """Best wall time of each `fn()` (after a warm-up call each), taken in turns until `seconds` have passed:
+    every function sees the same phases of a shared machine's drifting speed, so the ratios of the best times
+    do not depend on which ran in a fast phase. In each turn each function runs for `burst` seconds (at least
+    once), so that what follows a slow Python reference is timed warm, not only just after it flushed the
+    caches."""
     for fn in fns.values():
         jax.block_until_ready(fn())
     best = dict.fromkeys(fns, float("inf"))
     stop = time.perf_counter() + seconds
     while time.perf_counter() < stop:
         for name, fn in fns.items():
-            start = time.perf_counter()
-            jax.block_until_ready(fn())
-            best[name] = min(best[name], time.perf_counter() - start)
+            turn_end = time.perf_counter() + burst
+            while True:
+                start = time.perf_counter()
+                jax.block_until_ready(fn())
+                end = time.perf_counter()
+                best[name] = min(best[name], end - start)
+                if end >= turn_end:
+                    break
     return best
 
 

@@ -136,12 +136,12 @@ def main(argv=None):
     sample = max(1, batch // 20)
     some = list(zip(scenes[:sample], starts[:sample], strict=True))
     loop_seconds = best_time(lambda: [specular(s, x) for s, x in some], repeats=2) * batch / sample
-    first, vmap_best, vmap_worst = timed(lambda: batched(scenes, starts), repeats=3)
+    first, vmap_best, vmap_worst = timed(lambda: batched(scenes, starts), repeats=10)
     # The same curves, each with image points of its own (moved by a hair): nothing computed from the image
     # data is shared, as in a batch of noisy trials.
     images = m[None] * (1.0 + 1e-9 * jnp.cos(jnp.arange(batch, dtype=float)))[:, None, None]
     own = eqx.filter_jit(jax.vmap(lambda i, s, x: recover("specular", s, x, image_points=i)))
-    own_first, own_best, own_worst = timed(lambda: own(images, scenes, starts), repeats=3)
+    own_first, own_best, own_worst = timed(lambda: own(images, scenes, starts), repeats=10)
     rows = [
         (f"scipy solve_ivp, {batch} curves (extrapolated)", scipy_seconds * batch),
         (f"jax RK4 specular, loop of {batch} (extrapolated)", loop_seconds),
