@@ -24,6 +24,11 @@ def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+def _components(a: Float[Array, "*batch k"]) -> tuple[Float[Array, "*batch"], ...]:
+    """The last axis of `a` as a tuple of arrays (the scalar form the fields and diagnostics are written in)."""
+    return tuple(a[..., k] for k in range(a.shape[-1]))
+
+
 def _rows_times(points: Float[Array, "n 3"], matrix: Float[Array, "3 3"]) -> Float[Array, "n 3"]:
     """`points @ matrix`, written out: a 3-term sum per entry fuses with what surrounds it, where a dot of
     inner size 3 is a library call of its own (over a batch of curves, a tenth of the time)."""
@@ -465,11 +470,11 @@ def _stage_coefficients(method, data, centre, focal, steps, intervals):
     # The interpolated data once, in memory: without the barrier XLA recomputes the interpolation inside
     # each coefficient's loop.
     m, m_dot, scene_points = jax.lax.optimization_barrier(data.at_stages(steps, intervals))
-    split = lambda a: tuple(a[..., k] for k in range(a.shape[-1]))
     # Called on whole arrays, not vmapped over the stage times: under a caller's `vmap` a vmap inside would
     # move the batch axes apart, and XLA would transpose every coefficient array back.
-    coefficients = computed_once(*_COEFFICIENTS[method](split(m), split(m_dot), centre, focal))
-    return tuple(_by_stage(c, intervals.shape[0], steps) for c in (*coefficients, *split(scene_points)))
+    coefficients = computed_once(*_COEFFICIENTS[method](_components(m), _components(m_dot), centre, focal))
+    stage_inputs = (*coefficients, *_components(scene_points))
+    return tuple(_by_stage(c, intervals.shape[0], steps) for c in stage_inputs)
 
 
 def _by_stage(values, k, steps):
@@ -479,7 +484,8 @@ def _by_stage(values, k, steps):
     return jnp.concatenate([ends[:-1, None], interior, ends[1:, None]], axis=1)
 
 
-# Each field is scaled by `args[0]`, `moving`: 1, or 0 where the start was not finite (`_finite_inputs`).
+# Each field is scaled by `args[0]`, `moving`: 1, or 0 where the start was not finite (`_finite_inputs`);
+# inside each field, within its one loop, where a wrapper's product would be a kernel more a stage.
 
 
 def _specular_field(centre):
@@ -658,13 +664,12 @@ def _diagnostics(method, data: _Samples, points, centre, focal, rank_rtol):
     if method == "paper":
         matrices = jax.vmap(lambda m, m_dot: paper_system(m, m_dot, centre, focal)[0])(data.m, data.m_dot)
         sv = _singular_values(matrices)
-        ray, _ = _ray_components((data.m[:, 0], data.m[:, 1]), (data.m_dot[:, 0], data.m_dot[:, 1]), focal)
+        ray, _ = _ray_components(_components(data.m), _components(data.m_dot), focal)
         normal = jax.vmap(bisector, in_axes=(0, 0, None))(points, data.scene_points, centre)
-        cosine = _dot(tuple(normal[:, k] for k in range(3)), ray)
+        cosine = _dot(_components(normal), ray)
     else:
-        split = lambda a: tuple(a[:, k] for k in range(a.shape[1]))
         rows, ray, cosine = _specular_rows(
-            split(data.m), split(data.m_dot), split(data.scene_points), split(points), tuple(centre), focal
+            *map(_components, (data.m, data.m_dot, data.scene_points, points)), tuple(centre), focal
         )
         # All in one loop (`computed_once`): each quotient and root shared by several results would be a loop.
         *sv, cosine = computed_once(*_specular_singular_values(rows, ray), cosine)
