@@ -21,6 +21,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
+from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._camera import Camera
@@ -505,7 +506,8 @@ def forward_project(
 
     - `camera`: the `Camera`.
     - `mirror`: any `MirrorOfRevolution`.
-    - `scene_points`: shape `(n, 3)`.
+    - `scene_points`: shape `(n, 3)`. Sharded over devices on an explicit mesh (`jax.sharding`), each device
+      projects its own points (`jax.shard_map`; the `fallback` fraction is then counted per device).
     - `grid`: rays per image side for the initial guess (static).
     - `solver`: the optimistix root finder of the search (default Newton; `rtol`, `atol` are its tolerances
       on the step, relative and absolute in metres; `atol` also bounds the dimensionless residual). Newton
@@ -535,16 +537,30 @@ def forward_project(
             "no camera ray reaches the mirror: the mirror sheet does not face the camera (check the mirror's "
             "parameters and opening, and the camera's centre and rotation)"
         )
-    return _forward_project_finite(
-        camera,
-        mirror,
-        scene_points,
-        table,
+    project = functools.partial(
+        _forward_project_finite,
         solver=solver,
         fallback_solver=fallback_solver,
         max_steps=max_steps,
         fallback=fallback,
     )
+    sharded = _explicitly_sharded_points(scene_points)
+    if sharded is not None:
+        # Points sharded on an explicit mesh: each device projects its own (the tiling and the stand-in index the
+        # point axis, which explicit sharding refuses); the tables and parameters are replicated.
+        mesh, axes = sharded
+        project = jax.shard_map(project, mesh=mesh, in_specs=(P(), P(), P(axes), P()), out_specs=P(axes))
+    return project(camera, mirror, scene_points, table)
+
+
+def _explicitly_sharded_points(scene_points) -> tuple | None:
+    """`(mesh, axes)` where the point axis of `scene_points` is sharded over explicit mesh axes, else `None`.
+    (JAX shards an axis explicitly only where its devices divide it, so each device gets the same count.)"""
+    sharding = getattr(jax.typeof(scene_points), "sharding", None)
+    spec = getattr(sharding, "spec", None)
+    if not spec or spec[0] is None:
+        return None
+    return sharding.mesh, spec[0]
 
 
 @eqx.filter_jit

@@ -52,6 +52,9 @@ def difference(a, b):
 
 
 one_recovery, one_projection = jax.jit(recover)(scenes, starts), jax.jit(project)(points)
+one_gradient = jax.grad(
+    lambda mirror, points: jnp.sum(jm.forward_project(camera, mirror, points).image_points ** 2), argnums=(0, 1)
+)(mirror, points)
 report = {"devices": jax.device_count(), "valid": [bool(v) for v in one_recovery.valid[:, -1]]}
 for kind in ("explicit", "auto"):
     mesh = jax.make_mesh((4,), ("batch",), axis_types=(getattr(AxisType, kind.capitalize()),))
@@ -61,13 +64,18 @@ for kind in ("explicit", "auto"):
         # Points through `shard_map` (each device its own tiles), and, on the automatic mesh, as they come.
         local = jax.shard_map(project, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"))
         projection = jax.jit(local)(put(points))
-        plain = jax.jit(project)(put(points)) if kind == "auto" else projection
+        plain = jax.jit(project)(put(points))
+        # On the explicit mesh the gradient too, with respect to the mirror and the points.
+        loss = lambda mirror, points: jnp.sum(jm.forward_project(camera, mirror, points).image_points ** 2)
+        gradient = jax.jit(jax.grad(loss, argnums=(0, 1)))(mirror, put(points))
     report[kind] = {
         "recovery": difference(recovery, one_recovery),
         "recovery_devices": len(recovery.mirror_points.sharding.device_set),
         "projection": difference(projection, one_projection),
         "plain_projection": difference(plain, one_projection),
         "projection_devices": len(projection.mirror_points.sharding.device_set),
+        "plain_projection_devices": len(plain.mirror_points.sharding.device_set),
+        "gradient": difference(gradient, one_gradient),
     }
 print(json.dumps(report))
 """
@@ -94,3 +102,7 @@ def test_batches_sharded_over_four_devices_equal_one_device(tmp_path):
         # step counts, the same points to rounding.
         assert report[kind]["projection"] < 1e-13 and report[kind]["plain_projection"] < 1e-13, kind
         assert report[kind]["projection_devices"] == 4, kind
+        # Implicit derivatives through each device's solve: the mirror's summed over the devices.
+        assert report[kind]["gradient"] < 1e-12, kind
+    # On the explicit mesh forward_project runs itself per device, its result sharded as its points.
+    assert report["explicit"]["plain_projection_devices"] == 4
