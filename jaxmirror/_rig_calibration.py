@@ -47,7 +47,17 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._conic_fit import FitResult
 from ._mirrors import Conic
-from ._misc import LOSSES, OUTLIER_SCALES, CentredFrame, is_concrete, robust_residuals, safe_norm, tiny, unit
+from ._misc import (
+    LOSSES,
+    OUTLIER_SCALES,
+    CentredFrame,
+    float_array,
+    is_concrete,
+    robust_residuals,
+    safe_norm,
+    tiny,
+    unit,
+)
 from ._rig import Pose, Rig, rotation_matrix
 from ._solvers import GEODESIC_H, geodesic_acceleration
 from ._solvers import levenberg_marquardt as _written_out_lm
@@ -756,7 +766,6 @@ def _sd_scales(
     return jnp.where(scale > 0, scale, 1.0)
 
 
-@eqx.filter_jit
 def calibrate_rig(
     init: Rig,
     pattern: Float[ArrayLike, "n 3"],
@@ -803,7 +812,7 @@ def calibrate_rig(
       `"cauchy"`, as `calibrate_conic`'s: the reprojection stage minimises the residuals `r √(ρ(s)/s)`,
       `s = ‖r‖²/loss_scale²`, and the ray-space stage before it the point-to-ray offsets with each point's
       scale the offset of `loss_scale` pixels there.
-    - `loss_scale`: the robust loss's scale in pixels (static), about 2–3 times the pixel noise.
+    - `loss_scale`: the robust loss's scale in pixels, about 2–3 times the pixel noise.
     - `grid`: `forward_project`'s initial-guess grid.
     - `throw`: raise (as optimistix does) when `result` is not `FitResult.successful`; `False` returns the
       `RigCalibration` with its `result` (under `vmap`, for example).
@@ -814,8 +823,48 @@ def calibrate_rig(
     """
     if loss not in LOSSES:
         raise ValueError(f"calibrate_rig: `loss` must be one of {LOSSES}, got {loss!r}")
-    if not loss_scale > 0:
+    if is_concrete(loss_scale) and not loss_scale > 0:
         raise ValueError(f"calibrate_rig: `loss_scale` must be positive, got {loss_scale}")
+    # One compilation whatever `throw`, `loss_scale` and `max_condition` (a Python float would be static
+    # under `filter_jit`): a fit with `throw=False` after one with `throw=True` costs no half-minute compile.
+    calibration = _calibrate_rig(
+        init,
+        pattern,
+        image_points,
+        visible,
+        fit=fit,
+        poses=poses,
+        solver=solver,
+        max_steps=max_steps,
+        max_condition=float_array(max_condition),
+        max_relative_sd=max_relative_sd,
+        loss=loss,
+        loss_scale=float_array(loss_scale),
+        grid=grid,
+    )
+    if throw:
+        calibration = calibration.result.error_if(calibration, calibration.result != FitResult.successful)
+    return calibration
+
+
+@eqx.filter_jit
+def _calibrate_rig(
+    init,
+    pattern,
+    image_points,
+    visible,
+    *,
+    fit,
+    poses,
+    solver,
+    max_steps,
+    max_condition,
+    max_relative_sd,
+    loss,
+    loss_scale,
+    grid,
+):
+    """`calibrate_rig` without its `throw`."""
     if visible is None:
         visible = jnp.ones(jnp.shape(image_points)[:2], dtype=bool)
     pattern, image_points, visible = _check_inputs(pattern, image_points, visible, "calibrate_rig")
@@ -959,7 +1008,7 @@ def calibrate_rig(
         result,
         FitResult.poorly_determined,
     )
-    calibration = RigCalibration(
+    return RigCalibration(
         rig,
         estimated_poses,
         theta,
@@ -976,9 +1025,6 @@ def calibrate_rig(
         result,
         ray_steps + reprojection_steps,
     )
-    if throw:
-        calibration = result.error_if(calibration, result != FitResult.successful)
-    return calibration
 
 
 @eqx.filter_jit

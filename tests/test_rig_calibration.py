@@ -385,6 +385,10 @@ def test_calibrate_rig_robust_loss_removes_gross_outliers():
     sd = np.asarray(clean.sd)
     plain = jm.calibrate_rig(nominal, pattern, corrupted, visible, throw=False)
     assert np.max(np.abs(np.asarray(plain.parameters - clean.parameters)) / sd) > 3
+    # That fit's result is not successful, and with `throw` (the default) it raises, naming why.
+    assert plain.result == jm.FitResult.poorly_determined
+    with pytest.raises(eqx.EquinoxRuntimeError, match="exceeds `max_relative_sd`"):
+        jm.calibrate_rig(nominal, pattern, corrupted, visible)
     for loss, tolerance in (("cauchy", 0.3), ("huber", 1.0)):
         robust = jm.calibrate_rig(nominal, pattern, corrupted, visible, loss=loss, loss_scale=1.5)
         np.testing.assert_array_equal(robust.inliers, np.asarray(robust.used) & ~bad)
