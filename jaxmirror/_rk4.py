@@ -7,9 +7,6 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 from jaxtyping import ArrayLike, Float, PyTree
 
-# Intervals per iteration of the integration loop: unrolling shares the loop's per-iteration cost.
-_UNROLL = 1
-
 
 def _axpy(a, x, y):
     return jtu.tree_map(lambda xi, yi: yi + a * xi, x, y)
@@ -141,7 +138,7 @@ def rk4(
     def chunk_body(y, first):
         index = first + jnp.arange(chunk)
         u = read(jnp.minimum(index, max(intervals - 1, 0)))
-        return jax.lax.scan(scan_body, y, ((padded[index], padded[index + 1]), u), unroll=_UNROLL)
+        return jax.lax.scan(scan_body, y, ((padded[index], padded[index + 1]), u))
 
     _, ys = jax.lax.scan(chunk_body, y0, jnp.arange(chunks) * chunk)
     ys = jtu.tree_map(lambda a: a.reshape((chunks * chunk,) + a.shape[2:])[:intervals], ys)
