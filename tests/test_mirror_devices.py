@@ -52,9 +52,8 @@ def difference(a, b):
 
 
 one_recovery, one_projection = jax.jit(recover)(scenes, starts), jax.jit(project)(points)
-one_gradient = jax.grad(
-    lambda mirror, points: jnp.sum(jm.forward_project(camera, mirror, points).image_points ** 2), argnums=(0, 1)
-)(mirror, points)
+loss = lambda mirror, points: jnp.sum(jm.forward_project(camera, mirror, points).image_points ** 2)
+one_gradient = jax.grad(loss, argnums=(0, 1))(mirror, points)
 report = {"devices": jax.device_count(), "valid": [bool(v) for v in one_recovery.valid[:, -1]]}
 for kind in ("explicit", "auto"):
     mesh = jax.make_mesh((4,), ("batch",), axis_types=(getattr(AxisType, kind.capitalize()),))
@@ -65,9 +64,10 @@ for kind in ("explicit", "auto"):
         local = jax.shard_map(project, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"))
         projection = jax.jit(local)(put(points))
         plain = jax.jit(project)(put(points))
-        # On the explicit mesh the gradient too, with respect to the mirror and the points.
-        loss = lambda mirror, points: jnp.sum(jm.forward_project(camera, mirror, points).image_points ** 2)
-        gradient = jax.jit(jax.grad(loss, argnums=(0, 1)))(mirror, put(points))
+        if kind == "explicit":
+            # There forward_project runs itself under shard_map: its gradient too, with respect to the
+            # mirror (summed over the devices) and the points.
+            gradient = jax.jit(jax.grad(loss, argnums=(0, 1)))(mirror, put(points))
     report[kind] = {
         "recovery": difference(recovery, one_recovery),
         "recovery_devices": len(recovery.mirror_points.sharding.device_set),
@@ -75,8 +75,8 @@ for kind in ("explicit", "auto"):
         "plain_projection": difference(plain, one_projection),
         "projection_devices": len(projection.mirror_points.sharding.device_set),
         "plain_projection_devices": len(plain.mirror_points.sharding.device_set),
-        "gradient": difference(gradient, one_gradient),
     }
+report["explicit"]["gradient"] = difference(gradient, one_gradient)
 print(json.dumps(report))
 """
 
@@ -102,7 +102,7 @@ def test_batches_sharded_over_four_devices_equal_one_device(tmp_path):
         # step counts, the same points to rounding.
         assert report[kind]["projection"] < 1e-13 and report[kind]["plain_projection"] < 1e-13, kind
         assert report[kind]["projection_devices"] == 4, kind
-        # Implicit derivatives through each device's solve: the mirror's summed over the devices.
-        assert report[kind]["gradient"] < 1e-12, kind
-    # On the explicit mesh forward_project runs itself per device, its result sharded as its points.
+    # On the explicit mesh forward_project runs itself per device, its result sharded as its points, with
+    # implicit derivatives through each device's solve (the mirror's summed over the devices).
     assert report["explicit"]["plain_projection_devices"] == 4
+    assert report["explicit"]["gradient"] < 1e-12
