@@ -519,6 +519,37 @@ def _geodesic_acceleration(problem, measure, damped_solve, lin: _Linearised, y, 
     return jnp.where(seen, jnp.concatenate([a_rig, a_pose.reshape(-1)]), 0.0)
 
 
+def _optimality(measure, y, observed, problem, used):
+    """`Jᵀr` of `measure`'s residuals at the flat unknowns `y` (rig, then poses), from the blocked
+    linearisation (where a `jax.grad` through `_residuals` would trace its derivative rule, linearise and
+    transpose it)."""
+    k = used.shape[0]
+    p = y.shape[0] - 6 * k
+    lin = _linearise(problem, y[:p], y[p:].reshape(k, 6), observed, used, measure)
+    _, _, _, g_rig, g_pose = _normal_equations(lin)
+    return jnp.concatenate([g_rig, g_pose.reshape(-1)])
+
+
+# The implicit function theorem on the optimality condition `Jᵀr = 0`, as `lax.custom_root` gives it, but as a
+# `custom_jvp`, whose rule is traced only when the solution is differentiated (`custom_root` traces the
+# condition and its linearisation on every call: 2–3 s of a calibration's 4–7 s of tracing). Everything the
+# rule reads is an argument: a `custom_jvp` may not close over the tracers of a surrounding `cond` or loop.
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _implicit_solution(measure, y, observed, problem, used):
+    """`y`, a solution of `measure`'s least squares for the pixels `observed`, with implicit derivatives with
+    respect to them (those with respect to `problem` are not needed: it is held constant)."""
+    return y
+
+
+@_implicit_solution.defjvp
+def _implicit_solution_jvp(measure, primals, tangents):
+    y, observed, problem, used = primals
+    condition = lambda x, o: _optimality(measure, x, o, problem, used)
+    _, d_condition = jax.jvp(lambda o: condition(y, o), (observed,), (tangents[1],))
+    hessian = jax.jacfwd(lambda x: condition(x, observed))(y)
+    return y, -jnp.linalg.solve(hessian, d_condition)
+
+
 def _levenberg_marquardt(
     problem: _Problem, y0, observed, used, *, rtol, atol, max_steps, measure=_reprojection, implicit=True
 ):
@@ -538,8 +569,8 @@ def _levenberg_marquardt(
     each); following the curvature takes a few tens. Termination is optimistix's Cauchy test on the step and
     on the cost (`atol + rtol |·|`, max norm), as in `calibrate_conic`, also met by a trial that rounding
     makes no better than the point it came from (the point is kept). With `implicit`, the solution carries
-    implicit derivatives with respect to the observed pixels through the optimality condition `Jᵀr = 0`
-    (`lax.custom_root`), as optimistix's `ImplicitAdjoint` gives them; without, none (a start for another
+    implicit derivatives with respect to the observed pixels through the optimality condition `Jᵀr = 0`,
+    as optimistix's `ImplicitAdjoint` gives them; without, none (a start for another
     solve, whose own derivatives do not depend on it: the rule is then not traced at all).
 
     Returns the rig unknowns, the pose unknowns, the accepted linearisation at the solution, an
@@ -616,18 +647,7 @@ def _levenberg_marquardt(
         u, pose_u = split(jax.lax.stop_gradient(y))
         return u, pose_u, lin, result, steps
 
-    def optimality(y):
-        # Jᵀr from the blocked linearisation (traced once more, where a jax.grad through `_residuals` would
-        # trace its derivative rule, linearise and transpose it: seconds of tracing for nothing, as the rule
-        # is only needed when the solution is differentiated)
-        lin = _linearise(problem, *split(y), observed, used, measure)
-        _, _, _, g_rig, g_pose = _normal_equations(lin)
-        return flatten(g_rig, g_pose)
-
-    def tangent_solve(linear, b):
-        return jnp.linalg.solve(jax.jacfwd(linear)(b), b)
-
-    y = jax.lax.custom_root(optimality, jax.lax.stop_gradient(y), lambda _, x: x, tangent_solve)
+    y = _implicit_solution(measure, jax.lax.stop_gradient(y), observed, problem, used)
     u, pose_u = split(y)
     return u, pose_u, lin, result, steps
 

@@ -366,6 +366,32 @@ def test_blocked_singular_values_match_the_dense_svd(views, rows, p):
     np.testing.assert_allclose(values[expected.size :], 0.0, atol=1e-13 * expected[0])
 
 
+def test_estimate_derivatives_with_respect_to_the_pixels_match_finite_differences():
+    """The fitted parameters carry implicit derivatives with respect to the observed pixels (the implicit
+    function theorem on `Jᵀr = 0`): forward mode along a random direction of every observed pixel against a
+    central difference of two more fits, and reverse mode against forward mode (⟨vjp(e), d⟩ = jvp(d)ᵢ)."""
+    truth = rigs.tilted_rig("hyperboloid", tilt=(-0.04, 0.01), offset=(0.005, 0.004))
+    pattern = rigs.checkerboard()
+    poses = rigs.random_views(jax.random.key(1), _VIEWS)
+    pixels, visible = _observe(truth, poses, pattern)
+    nominal = rigs.tilted_rig("hyperboloid")
+    noisy = pixels + 0.5 * jax.random.normal(jax.random.key(3), pixels.shape)
+    direction = jnp.where(visible[..., None], jax.random.normal(jax.random.key(5), pixels.shape), 0.0)
+    fit = lambda px: jm.calibrate_rig(nominal, pattern, px, visible, throw=False).parameters
+
+    def derivatives(px):
+        parameters, forward = jax.jvp(fit, (px,), (direction,))
+        _, pullback = jax.vjp(fit, px)
+        return parameters, forward, pullback(jnp.eye(parameters.shape[0])[1])[0]
+
+    parameters, forward, cotangent = jax.jit(derivatives)(noisy)
+    assert np.all(np.isfinite(np.asarray(forward))) and np.max(np.abs(np.asarray(forward))) > 1e-4
+    h = 1e-3  # pixels; the fits converge to 1e-10 of their unknowns' scale
+    central = (fit(noisy + h * direction) - fit(noisy - h * direction)) / (2 * h)
+    np.testing.assert_allclose(forward, central, rtol=1e-6, atol=1e-6 * np.max(np.abs(np.asarray(central))))
+    np.testing.assert_allclose(float(jnp.sum(cotangent * direction)), float(forward[1]), rtol=1e-10)
+
+
 def test_calibrate_rig_robust_loss_removes_gross_outliers():
     """Every 20th observed corner moved by 40 px: least squares is pulled several standard deviations off the
     fit of the clean points alone; the Cauchy loss returns to it (within a fraction of a standard deviation)
