@@ -28,6 +28,8 @@ from ._misc import (
     CentredFrame,
     check_points,
     finite_points,
+    float_array,
+    is_concrete,
     robust_residuals,
     safe_sqrt,
 )
@@ -216,7 +218,6 @@ class Calibration(eqx.Module):
     num_steps: Int[Array, ""]
 
 
-@eqx.filter_jit
 def calibrate_conic(
     camera: Camera,
     image_points: Float[ArrayLike, "n 2"],
@@ -260,7 +261,7 @@ def calibrate_conic(
       loss of each point's residual norm, `"huber"` or `"cauchy"` (as scipy's `least_squares`), which bounds
       (Huber) or removes (Cauchy) the pull of gross outliers; minimised by the same solver through the
       residuals `r √(ρ(s)/s)`, `s = ‖r‖²/loss_scale²`.
-    - `loss_scale`: the robust loss's scale δ in pixels (static): residuals well beyond it count less.
+    - `loss_scale`: the robust loss's scale δ in pixels: residuals well beyond it count less.
       About 2–3 times the pixel noise.
     - `noise`: the pixel noise's standard deviation, if known: then the inliers' residuals are tested against
       it (χ², `chi2_p_value`) and the covariance uses it.
@@ -274,15 +275,57 @@ def calibrate_conic(
 
     A `Calibration`: the estimate, its residuals, a covariance from JᵀJ, and the result.
     """
-    image_points, scene_points = check_points(image_points, scene_points, 1, "calibrate_conic")
     if not isinstance(init, Conic):
         raise ValueError(f"calibrate_conic: `init` must be a Conic, got {type(init).__name__}")
     if loss not in LOSSES:
         raise ValueError(f"calibrate_conic: `loss` must be one of {LOSSES}, got {loss!r}")
-    if not loss_scale > 0:
+    if is_concrete(loss_scale) and not loss_scale > 0:
         raise ValueError(f"calibrate_conic: `loss_scale` must be positive, got {loss_scale}")
-    if noise is not None and not noise > 0:
+    if noise is not None and is_concrete(noise) and not noise > 0:
         raise ValueError(f"calibrate_conic: `noise` must be positive, got {noise}")
+    # One compilation whatever `throw` and the floats (a Python float would be static under `filter_jit`):
+    # a fit with `throw=False` after one with `throw=True`, or at another `noise`, costs no 8 s compile.
+    calibration = _calibrate_conic(
+        camera,
+        image_points,
+        scene_points,
+        init=init,
+        fit_camera=fit_camera,
+        solver=solver,
+        max_steps=max_steps,
+        max_condition=float_array(max_condition),
+        max_relative_sd=float_array(max_relative_sd),
+        loss=loss,
+        loss_scale=float_array(loss_scale),
+        noise=None if noise is None else float_array(noise),
+        chi2_level=float_array(chi2_level),
+        grid=grid,
+    )
+    if throw:
+        calibration = calibration.result.error_if(calibration, calibration.result != FitResult.successful)
+    return calibration
+
+
+@eqx.filter_jit
+def _calibrate_conic(
+    camera,
+    image_points,
+    scene_points,
+    *,
+    init,
+    fit_camera,
+    solver,
+    max_steps,
+    max_condition,
+    max_relative_sd,
+    loss,
+    loss_scale,
+    noise,
+    chi2_level,
+    grid,
+):
+    """`calibrate_conic` without its `throw`."""
+    image_points, scene_points = check_points(image_points, scene_points, 1, "calibrate_conic")
     names = _names(tuple(fit_camera))
     image_points, scene_points, finite = finite_points(image_points, scene_points)
     n, p = image_points.shape[0], len(names)
@@ -441,8 +484,6 @@ def calibrate_conic(
         result,
         num_steps,
     )
-    if throw:
-        calibration = result.error_if(calibration, result != FitResult.successful)
     return calibration
 
 

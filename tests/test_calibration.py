@@ -1,6 +1,7 @@
 """Calibration by gradient: noise-free recovery, the loss gradient and the solution's implicit gradient against
 finite differences, the Cramér–Rao bound against a finite-difference Jacobian, sheet heights, bad input."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -154,6 +155,9 @@ def test_gross_outliers_are_flagged_by_chi2_and_removed_by_a_robust_loss(outlier
     plain = jm.calibrate_conic(camera, corrupted, scene, **options)
     assert plain.result == jm.FitResult.inconsistent_residuals
     assert float(plain.chi2_p_value) < 1e-100
+    # With `throw` (the default) that fit raises, naming why; another `noise` reuses the compilation.
+    with pytest.raises(eqx.EquinoxRuntimeError, match="too large for the stated pixel noise"):
+        jm.calibrate_conic(camera, corrupted, scene, init=init, noise=0.6)
     assert np.max(np.abs(np.asarray(plain.parameters - clean.parameters)) / sd) > 3
     for loss in ("cauchy", "huber"):
         robust = jm.calibrate_conic(camera, corrupted, scene, loss=loss, loss_scale=1.5, **options)
