@@ -24,7 +24,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._camera import Camera
 from ._mirrors import Conic
-from ._misc import CentredFrame, check_points, finite_points, safe_norm, unit
+from ._misc import CentredFrame, check_points, finite_points, float_array, safe_norm, unit
 from ._reflection import bisector
 from ._solvers import block_arrow_jacobian, levenberg_marquardt
 
@@ -351,7 +351,6 @@ class ConicFit(eqx.Module):
     num_steps: Int[Array, ""]
 
 
-@eqx.filter_jit
 def conic_from_points(
     camera: Camera,
     image_points: Float[ArrayLike, "n 2"],
@@ -404,18 +403,41 @@ def conic_from_points(
 
     A `ConicFit`: the conic, the heights, the mirror points, the result and the condition number.
     """
-    image_points, scene_points = check_points(image_points, scene_points, 2, "conic_from_points")
     if init is not None and not isinstance(init, Conic):
         raise ValueError(f"conic_from_points: `init` must be a Conic or None, got {type(init).__name__}")
-    image_points, scene_points, finite = finite_points(image_points, scene_points)
     if starts < (1 if init is None else 0):
         raise ValueError(
             f"conic_from_points: `starts` must be at least {1 if init is None else 0}, got {starts}"
         )
+    # One compilation whatever `throw` and `max_condition` (a Python float would be static under `filter_jit`).
+    fit = _conic_from_points(
+        camera,
+        image_points,
+        scene_points,
+        init=init,
+        starts=starts,
+        pixels=pixels,
+        opening=opening,
+        solver=solver,
+        max_steps=max_steps,
+        max_condition=float_array(max_condition),
+    )
+    if throw:
+        fit = fit.result.error_if(fit, fit.result != FitResult.successful)
+    return fit
+
+
+@eqx.filter_jit
+def _conic_from_points(
+    camera, image_points, scene_points, *, init, starts, pixels, opening, solver, max_steps, max_condition
+):
+    """`conic_from_points` without its `throw`."""
+    image_points, scene_points = check_points(image_points, scene_points, 2, "conic_from_points")
+    image_points, scene_points, finite = finite_points(image_points, scene_points)
     data = _data(camera, image_points, scene_points, pixels, opening if init is None else init.opening)
     starts_ = _starts(data, init, starts)
     solved = _best(_wellposed_residuals, solver, starts_, data, max_steps, max_condition, block_arrow=True)
-    fit = ConicFit(
+    return ConicFit(
         Conic(*solved.abc, opening=data.opening),
         solved.heights,
         solved.mirror_points,
@@ -426,9 +448,6 @@ def conic_from_points(
         solved.cost,
         solved.num_steps,
     )
-    if throw:
-        fit = fit.result.error_if(fit, fit.result != FitResult.successful)
-    return fit
 
 
 class LiteralConicFit(eqx.Module):
