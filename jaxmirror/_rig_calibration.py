@@ -826,8 +826,8 @@ def calibrate_rig(
     - `max_steps`: the step limit of each stage.
     - `max_condition`: a condition number of J above this gives `FitResult.rank_deficient`.
     - `max_relative_sd`: a `relative_sd` of any parameter fitted above this gives
-      `FitResult.poorly_determined`: a float, or an array (varied without recompiling), either scalar or
-      one threshold per parameter, shape `(p,)` in the order of `names`.
+      `FitResult.poorly_determined`: a scalar or one threshold per parameter, shape `(p,)` in the order of
+      `names` (varied without recompiling).
     - `loss`: `"squared"` (least squares), or a robust loss of each point's reprojection error, `"huber"` or
       `"cauchy"`, as `calibrate_conic`'s: the reprojection stage minimises the residuals `r √(ρ(s)/s)`,
       `s = ‖r‖²/loss_scale²`, and the ray-space stage before it the point-to-ray offsets with each point's
@@ -845,8 +845,8 @@ def calibrate_rig(
         raise ValueError(f"calibrate_rig: `loss` must be one of {LOSSES}, got {loss!r}")
     if is_concrete(loss_scale) and not loss_scale > 0:
         raise ValueError(f"calibrate_rig: `loss_scale` must be positive, got {loss_scale}")
-    # One compilation whatever `throw`, `loss_scale` and `max_condition` (a Python float would be static
-    # under `filter_jit`): a fit with `throw=False` after one with `throw=True` costs no half-minute compile.
+    # One compilation whatever `throw` and the float options (a Python float would be static under
+    # `filter_jit`): a fit with `throw=False` after one with `throw=True` costs no half-minute compile.
     calibration = _calibrate_rig(
         init,
         pattern,
@@ -857,7 +857,7 @@ def calibrate_rig(
         solver=solver,
         max_steps=max_steps,
         max_condition=float_array(max_condition),
-        max_relative_sd=max_relative_sd,
+        max_relative_sd=float_array(max_relative_sd),
         loss=loss,
         loss_scale=float_array(loss_scale),
         grid=grid,
