@@ -20,7 +20,7 @@ from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._camera import Camera
-from ._conic_fit import FitResult, _camera_rays, _Data, _guess_start
+from ._conic_fit import FitResult, _camera_rays, _Data, _guess_start, raise_if_failed
 from ._mirrors import Conic
 from ._misc import (
     LOSSES,
@@ -301,9 +301,7 @@ def calibrate_conic(
         chi2_level=float_array(chi2_level),
         grid=grid,
     )
-    if throw:
-        calibration = calibration.result.error_if(calibration, calibration.result != FitResult.successful)
-    return calibration
+    return raise_if_failed(calibration, throw)
 
 
 @eqx.filter_jit

@@ -59,6 +59,12 @@ class FitResult(optx.RESULTS):  # pyright: ignore
     )
 
 
+def raise_if_failed(fit, throw: bool):
+    """`fit` (any result whose `result` is a `FitResult`), raising as optimistix does where `throw` and the
+    result is not `successful`. Applied outside the jitted solves, so that `throw` does not recompile them."""
+    return fit.result.error_if(fit, fit.result != FitResult.successful) if throw else fit
+
+
 class _Data(eqx.Module):
     centre: Float[Array, "3"]
     directions: Float[Array, "n 3"]
@@ -422,9 +428,7 @@ def conic_from_points(
         max_steps=max_steps,
         max_condition=float_array(max_condition),
     )
-    if throw:
-        fit = fit.result.error_if(fit, fit.result != FitResult.successful)
-    return fit
+    return raise_if_failed(fit, throw)
 
 
 @eqx.filter_jit

@@ -45,7 +45,7 @@ import optimistix as optx
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._conic_fit import FitResult
+from ._conic_fit import FitResult, raise_if_failed
 from ._mirrors import Conic
 from ._misc import (
     LOSSES,
@@ -862,9 +862,7 @@ def calibrate_rig(
         loss_scale=float_array(loss_scale),
         grid=grid,
     )
-    if throw:
-        calibration = calibration.result.error_if(calibration, calibration.result != FitResult.successful)
-    return calibration
+    return raise_if_failed(calibration, throw)
 
 
 @eqx.filter_jit

@@ -366,17 +366,23 @@ def test_blocked_singular_values_match_the_dense_svd(views, rows, p):
     np.testing.assert_allclose(values[expected.size :], 0.0, atol=1e-13 * expected[0])
 
 
-def test_estimate_derivatives_with_respect_to_the_pixels_match_finite_differences():
+@pytest.fixture(scope="module")
+def tilted_hyperboloid_views():
+    """A hyperboloid tilted by (-0.04, 0.01) rad and offset by (5, 4) mm, seen in `_VIEWS` random views of the
+    checkerboard at 0.5 px noise: the nominal (untilted) rig, the pattern, the noisy pixels, the visibility."""
+    truth = rigs.tilted_rig("hyperboloid", tilt=(-0.04, 0.01), offset=(0.005, 0.004))
+    pattern = rigs.checkerboard()
+    pixels, visible = _observe(truth, rigs.random_views(jax.random.key(1), _VIEWS), pattern)
+    noisy = pixels + 0.5 * jax.random.normal(jax.random.key(3), pixels.shape)
+    return rigs.tilted_rig("hyperboloid"), pattern, noisy, visible
+
+
+def test_estimate_derivatives_with_respect_to_the_pixels_match_finite_differences(tilted_hyperboloid_views):
     """The fitted parameters carry implicit derivatives with respect to the observed pixels (the implicit
     function theorem on `Jᵀr = 0`): forward mode along a random direction of every observed pixel against a
     central difference of two more fits, and reverse mode against forward mode (⟨vjp(e), d⟩ = jvp(d)ᵢ)."""
-    truth = rigs.tilted_rig("hyperboloid", tilt=(-0.04, 0.01), offset=(0.005, 0.004))
-    pattern = rigs.checkerboard()
-    poses = rigs.random_views(jax.random.key(1), _VIEWS)
-    pixels, visible = _observe(truth, poses, pattern)
-    nominal = rigs.tilted_rig("hyperboloid")
-    noisy = pixels + 0.5 * jax.random.normal(jax.random.key(3), pixels.shape)
-    direction = jnp.where(visible[..., None], jax.random.normal(jax.random.key(5), pixels.shape), 0.0)
+    nominal, pattern, noisy, visible = tilted_hyperboloid_views
+    direction = jnp.where(visible[..., None], jax.random.normal(jax.random.key(5), noisy.shape), 0.0)
     fit = lambda px: jm.calibrate_rig(nominal, pattern, px, visible, throw=False).parameters
 
     def derivatives(px):
@@ -392,17 +398,12 @@ def test_estimate_derivatives_with_respect_to_the_pixels_match_finite_difference
     np.testing.assert_allclose(float(jnp.sum(cotangent * direction)), float(forward[1]), rtol=1e-10)
 
 
-def test_calibrate_rig_robust_loss_removes_gross_outliers():
+def test_calibrate_rig_robust_loss_removes_gross_outliers(tilted_hyperboloid_views):
     """Every 20th observed corner moved by 40 px: least squares is pulled several standard deviations off the
     fit of the clean points alone; the Cauchy loss returns to it (within a fraction of a standard deviation)
     and the Huber loss nearly so, each flagging exactly the moved points as outliers, with the clean rms and
     standard deviations over its inliers."""
-    truth = rigs.tilted_rig("hyperboloid", tilt=(-0.04, 0.01), offset=(0.005, 0.004))
-    pattern = rigs.checkerboard()
-    poses = rigs.random_views(jax.random.key(1), _VIEWS)
-    pixels, visible = _observe(truth, poses, pattern)
-    nominal = rigs.tilted_rig("hyperboloid")
-    noisy = pixels + 0.5 * jax.random.normal(jax.random.key(3), pixels.shape)
+    nominal, pattern, noisy, visible = tilted_hyperboloid_views
     bad = np.zeros(visible.shape, bool)
     bad.reshape(-1)[::20] = True
     bad &= np.asarray(visible)
