@@ -532,7 +532,7 @@ def _optimality(measure, y, observed, problem, used):
 
 # The implicit function theorem on the optimality condition `Jᵀr = 0`, as `lax.custom_root` gives it, but as a
 # `custom_jvp`, whose rule is traced only when the solution is differentiated (`custom_root` traces the
-# condition and its linearisation on every call: 2–3 s of a calibration's 4–7 s of tracing). Everything the
+# condition and its linearisation on every call: a calibration traced in 5.5 s, now 2.0 s). Everything the
 # rule reads is an argument: a `custom_jvp` may not close over the tracers of a surrounding `cond` or loop.
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
 def _implicit_solution(measure, y, observed, problem, used):
@@ -569,9 +569,9 @@ def _levenberg_marquardt(
     each); following the curvature takes a few tens. Termination is optimistix's Cauchy test on the step and
     on the cost (`atol + rtol |·|`, max norm), as in `calibrate_conic`, also met by a trial that rounding
     makes no better than the point it came from (the point is kept). With `implicit`, the solution carries
-    implicit derivatives with respect to the observed pixels through the optimality condition `Jᵀr = 0`,
-    as optimistix's `ImplicitAdjoint` gives them; without, none (a start for another
-    solve, whose own derivatives do not depend on it: the rule is then not traced at all).
+    implicit derivatives with respect to the observed pixels through the optimality condition `Jᵀr = 0`
+    (`_implicit_solution`), as optimistix's `ImplicitAdjoint` gives them; without, none (a start for another
+    solve, whose own derivatives do not depend on it).
 
     Returns the rig unknowns, the pose unknowns, the accepted linearisation at the solution, an
     `optx.RESULTS` and the steps taken."""
