@@ -379,23 +379,22 @@ def tilted_hyperboloid_views():
 
 def test_estimate_derivatives_with_respect_to_the_pixels_match_finite_differences(tilted_hyperboloid_views):
     """The fitted parameters carry implicit derivatives with respect to the observed pixels (the implicit
-    function theorem on `Jᵀr = 0`): forward mode along a random direction of every observed pixel against a
-    central difference of two more fits, and reverse mode against forward mode (⟨vjp(e), d⟩ = jvp(d)ᵢ)."""
+    function theorem on `Jᵀr = 0`): their Jacobian by reverse mode (as `jax.grad` of a loss on the estimate
+    forms it, from the forward rule), applied to a random direction of every observed pixel, against a central
+    difference of two more fits along it."""
     nominal, pattern, noisy, visible = tilted_hyperboloid_views
     direction = jnp.where(visible[..., None], jax.random.normal(jax.random.key(5), noisy.shape), 0.0)
     fit = lambda px: jm.calibrate_rig(nominal, pattern, px, visible, throw=False).parameters
 
-    def derivatives(px):
-        parameters, forward = jax.jvp(fit, (px,), (direction,))
-        _, pullback = jax.vjp(fit, px)
-        return parameters, forward, pullback(jnp.eye(parameters.shape[0])[1])[0]
+    def jacobian(px):
+        parameters, pullback = jax.vjp(fit, px)
+        return jax.vmap(pullback)(jnp.eye(parameters.shape[0]))[0]
 
-    parameters, forward, cotangent = jax.jit(derivatives)(noisy)
-    assert np.all(np.isfinite(np.asarray(forward))) and np.max(np.abs(np.asarray(forward))) > 1e-4
+    along = jnp.einsum("pknc,knc->p", jax.jit(jacobian)(noisy), direction)
     h = 1e-3  # pixels; the fits converge to 1e-10 of their unknowns' scale
     central = (fit(noisy + h * direction) - fit(noisy - h * direction)) / (2 * h)
-    np.testing.assert_allclose(forward, central, rtol=1e-6, atol=1e-6 * np.max(np.abs(np.asarray(central))))
-    np.testing.assert_allclose(float(jnp.sum(cotangent * direction)), float(forward[1]), rtol=1e-10)
+    assert np.max(np.abs(np.asarray(central))) > 1e-4
+    np.testing.assert_allclose(along, central, rtol=1e-6, atol=1e-6 * np.max(np.abs(np.asarray(central))))
 
 
 def test_calibrate_rig_robust_loss_removes_gross_outliers(tilted_hyperboloid_views):
