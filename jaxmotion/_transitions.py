@@ -13,6 +13,7 @@ used), the normalised distance is `s = max_k d_k / tau_k`, and the candidates ar
 threshold; the momentum metric uses the linear and angular thresholds; the hybrid metric all three.
 """
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -51,7 +52,7 @@ def _minima(
     col_ok: dict[int, Bool[Array, " _m"]],
 ) -> Bool[Array, "_n _m"]:
     """The tie rule of `local_minima` at the entries `bordered[1:-1, 1:-1]`, whose neighbours beyond them are
-    the one-entry border.
+    the one-entry border. `bordered` holds no NaN (`_without_nan`).
 
     `row_ok[d]`, `col_ok[d]` (`d` = -1 or 1): whether the row (column) `d` away from each entry's is one it
     is compared with; a border entry's value is read only where it is not, so any value will do there.
@@ -59,8 +60,8 @@ def _minima(
     # A neighbour not compared reads as +inf, and each row is reduced once to the least of each entry and its
     # left and right: the neighbours before an entry (`_BEFORE`) are then the row above's least and the entry
     # on its left, those after it (`_AFTER`) the row below's least and the entry on its right, so an entry
-    # takes four minima and two comparisons, not eight comparisons and eight masks (1.4x faster). A NaN
-    # neighbour makes its minimum NaN, which fails the comparison as the neighbour itself did.
+    # takes four minima and two comparisons, not eight comparisons and eight masks (1.4x faster). A -inf
+    # neighbour (a NaN one, `_without_nan`) makes its minimum -inf, which fails the comparison.
     centre = bordered[1:-1, 1:-1]
     left = jnp.where(col_ok[-1][None, :], bordered[:, :-2], jnp.inf)
     right = jnp.where(col_ok[1][None, :], bordered[:, 2:], jnp.inf)
@@ -106,8 +107,14 @@ def local_minima(
     col_ok = {d: _same_block(cols, m, d) for d in (-1, 1)}
     # Written out once: the neighbour test reads it at several offsets, and a `distance` computed in the same jit
     # was formed at every one.
-    bordered = lax.optimization_barrier(jnp.pad(distance, 1, constant_values=jnp.inf))
+    bordered = lax.optimization_barrier(jnp.pad(_without_nan(distance), 1, constant_values=jnp.inf))
     return _minima(bordered, row_ok, col_ok)
+
+
+def _without_nan(distance: Array) -> Array:
+    """NaN as -inf, for `_minima`: an entry next to either is no minimum, and neither is one itself (it is
+    not finite), so the rule is unchanged; but no NaN reaches a `minimum`, whose NaN XLA's fast min/max drops."""
+    return jnp.where(jnp.isnan(distance), -jnp.inf, distance)
 
 
 class Thresholds(eqx.Module):
@@ -173,13 +180,16 @@ def normalised(distances: tuple[Array, ...], taus: tuple[ArrayLike, ...]) -> Arr
     """`normalised_distance` without its checks, for distances of one shape and scalar thresholds: shared by
     the dense and sparse paths, so that both give the same numbers bit for bit."""
     out = jnp.zeros(distances[0].shape, jnp.result_type(*distances))
+    unknown = jnp.zeros(distances[0].shape, bool)
     for d, tau in zip(distances, taus, strict=True):
         # Thresholds are applied in the distances' own precision, so that every path gives the same candidates.
         tau = jnp.asarray(tau).astype(d.dtype)
         # An unused distance (infinite threshold) contributes 0 even where it is +inf: inf / inf would be NaN.
         ratio = jnp.where(jnp.isinf(tau), 0.0, d / jnp.where(jnp.isinf(tau), 1.0, tau))
         out = jnp.maximum(out, ratio)
-    return out
+        unknown = unknown | jnp.isnan(ratio)
+    # NaN said explicitly, not left to `maximum`: compiled with fast min/max (`transition_mask`), it drops NaN.
+    return jnp.where(unknown, jnp.nan, out)
 
 
 class TransitionDatabase(eqx.Module):
@@ -300,7 +310,6 @@ def window_layout(clip_frames: tuple[int, ...], window: int) -> tuple[np.ndarray
 _BLOCK_BYTES = 2**20
 
 
-@eqx.filter_jit
 def transition_mask(
     database: TransitionDatabase, thresholds: Thresholds, *, block_rows: int | None = None
 ) -> Bool[Array, "w w"]:
@@ -326,7 +335,21 @@ def transition_mask(
     if block_rows is not None and block_rows < 1:
         raise ValueError(f"transition_mask: `block_rows` must be >= 1, got {block_rows}")
     default = max(1, _BLOCK_BYTES // (4 * max(w, 1)))
-    count = max(1, min(w, default if block_rows is None else block_rows))
+    return _transition_mask(
+        database, thresholds, count=max(1, min(w, default if block_rows is None else block_rows))
+    )
+
+
+# Compiled with XLA's fast min/max, whose `minimum` and `maximum` drop NaN: `normalised` and `_without_nan` say
+# NaN explicitly, so the mask is the one of the default lowering, 20-25 % sooner at 3856 windows (the
+# neighbour minima are most of its work). Compiler options hold for an outermost jit: inside another one, or
+# vmapped, the same mask comes from the default lowering.
+@functools.partial(jax.jit, static_argnames="count", compiler_options={"xla_cpu_enable_fast_min_max": True})
+def _transition_mask(
+    database: TransitionDatabase, thresholds: Thresholds, *, count: int
+) -> Bool[Array, "w w"]:
+    """`transition_mask` in blocks of `count` rows."""
+    w = database.clip.shape[0]
     row_ok = {d: _same_block(database.clip, w, d) for d in (-1, 1)}
     leaves, arrives = database._ends()
     arrive_on = (arrives, database.clip, database.start)
@@ -341,7 +364,7 @@ def transition_mask(
         # Edge columns repeated too (`mode="edge"`, which JAX builds by concatenation): fused after the
         # divisions, the constant pad of `local_minima` (`lax.pad`) ran 5x slower on XLA's CPU backend than they
         # did. Written out once, as in `local_minima`.
-        bordered = lax.optimization_barrier(jnp.pad(s, ((0, 0), (1, 1)), mode="edge"))
+        bordered = lax.optimization_barrier(jnp.pad(_without_nan(s), ((0, 0), (1, 1)), mode="edge"))
         # Minima are found on the full matrix and excluded pairs dropped afterwards, so the slope down into
         # the diagonal valley of a clip against itself yields no spurious candidates at the exclusion's edge.
         minima = _minima(bordered, {d: ok[rows] for d, ok in row_ok.items()}, row_ok)

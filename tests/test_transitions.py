@@ -160,6 +160,28 @@ def test_transition_mask_blocks_against_brute_force(block_rows, ties):
     assert expect.any() and np.array_equal(np.asarray(mask), expect)
 
 
+def test_transition_mask_with_nan_and_inf_distances_against_brute_force():
+    # The mask is compiled with XLA's fast min/max, whose `minimum` and `maximum` drop NaN: a NaN distance must
+    # still make its pair no transition and fail its neighbours' comparisons, as the rule (and numpy) say.
+    db = synthetic_database(seed=5)
+    rng = np.random.default_rng(5)
+    pc, lin = np.array(db.point_cloud), np.array(db.linear)
+    pc[rng.random(pc.shape) < 0.03] = np.nan
+    lin[rng.random(lin.shape) < 0.03] = np.nan
+    pc[rng.random(pc.shape) < 0.02] = np.inf
+    db = database_from_fields(pc, lin, db.angular, db.clip_frames, db.window)
+    tau = dict(point_cloud=0.08, linear=15.0)
+    s = np.maximum(pc / tau["point_cloud"], lin / tau["linear"])  # NaN wherever either is
+    clip = np.asarray(db.clip)
+    expect = brute_minima(s, clip, clip) & brute_allowed(db) & (s <= 1.0)
+    for block_rows in (None, 7):
+        mask = jaxmotion.transition_mask(db, jaxmotion.Thresholds(**tau), block_rows=block_rows)
+        assert expect.any() and np.array_equal(np.asarray(mask), expect)
+    np.testing.assert_array_equal(
+        np.isnan(jaxmotion.normalised_distance(pc, lin, db.angular, jaxmotion.Thresholds(**tau))), np.isnan(s)
+    )
+
+
 def test_transition_mask_vmap_equals_loop():
     db = synthetic_database(seed=3)
     pc = np.array([0.06, 0.07, 0.09])
