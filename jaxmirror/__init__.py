@@ -5,6 +5,7 @@ exactly, recovers the mirror points from image curves by integrating an ODE, and
 gradient.
 """
 
+from . import _xla_flags  # noqa: F401, I001 (first: it sets XLA_FLAGS before the imports below start JAX's backend)
 from . import _rigs as rigs  # noqa: F401 (the example rigs, as a namespace)
 from ._calibration import Calibration as Calibration
 from ._calibration import calibrate_conic as calibrate_conic

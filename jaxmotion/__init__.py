@@ -4,6 +4,7 @@ jaxmotion loads BVH and ASF/AMC clips, computes whole-body momentum from a segme
 frame distances (Kovar's point cloud, momentum, hybrid), and builds, measures and learns motion graphs.
 """
 
+from . import _xla_flags  # noqa: F401, I001 (first: it sets XLA_FLAGS before the imports below start JAX's backend)
 from . import _cache
 from ._alignment import Alignment as Alignment
 from ._alignment import floor_alignment as floor_alignment
