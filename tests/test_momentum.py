@@ -171,6 +171,38 @@ def test_clips_in_one_frame_bucket_share_a_compilation_and_match_numpy_at_every_
         np.testing.assert_allclose(traced.linear, result.linear, rtol=0, atol=1e-12)
 
 
+# JAX's default precision, float32, in a fresh process (this session runs in float64). With XLA:CPU's YNNPACK
+# fusions, jaxlib 0.10.2's default, the spin term's batched sum came out wrong (up to 12 % of the angular
+# momentum on these walks): `import jaxmotion` switches them off (`_xla_flags`).
+FLOAT32_MOMENTUM = """
+import sys, numpy as np, jaxmotion
+clip = jaxmotion.load(sys.argv[1])
+out = jaxmotion.momentum(clip, jaxmotion.body_model(clip.skeleton))
+assert out.angular.dtype == np.float32, out.angular.dtype
+np.savez(sys.argv[2], linear=np.asarray(out.linear), angular=np.asarray(out.angular))
+"""
+
+
+def test_float32_in_a_fresh_process_matches_numpy_at_every_frame(clips, cmu_dir, bandai_dir, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    for path, clip in zip(
+        (cmu_dir / "16_11.amc.gz", bandai_dir / "walk_angry_001.bvh.gz"), clips, strict=True
+    ):
+        out = tmp_path / "momentum.npz"
+        env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+        subprocess.run([sys.executable, "-c", FLOAT32_MOMENTUM, str(path), str(out)], env=env, check=True)
+        got = np.load(out)
+        _, linear, angular = _numpy_momentum(clip, jaxmotion.body_model(clip.skeleton), "central")
+        # float32 rounding, amplified by the central differences: up to 1e-4 of each quantity's largest value.
+        for name, expected in (("linear", linear), ("angular", angular)):
+            np.testing.assert_allclose(
+                got[name], expected, rtol=0, atol=1e-4 * np.abs(expected).max(), err_msg=name
+            )
+
+
 def test_gradient_is_finite_at_rest_and_matches_finite_differences(clips):
     clip = jaxmotion.trim(clips[1], 0, 12)
     body = jaxmotion.body_model(clip.skeleton)
