@@ -17,8 +17,9 @@ jaxmotion/_xla_flags.py and jaxmirror/_xla_flags.py are the same file: the two p
 other.
 """
 
-import importlib.metadata
 import os
+
+import jaxlib.version
 
 KEEP_YNN_ENV_VAR = "JAX_DIFFPHYS_KEEP_YNN"
 FLAG = "--xla_cpu_experimental_ynn_fusion_type"
@@ -27,7 +28,7 @@ FIRST_JAXLIB = (0, 8, 1)
 
 
 def _jaxlib_version() -> tuple[int, ...]:
-    release = importlib.metadata.version("jaxlib").split("+")[0].split(".")
+    release = jaxlib.version.__version__.split("+")[0].split(".")
     return tuple(int(part) for part in release[:3] if part.isdigit())
 
 
@@ -38,15 +39,16 @@ def switch_off_ynn_fusions() -> bool:
 
     Whether the flag was added.
     """
-    import jax._src.xla_bridge as xla_bridge  # public JAX cannot tell whether its backend has started
-
     flags = os.environ.get("XLA_FLAGS", "")
     if (
         FLAG.lstrip("-") in flags
         or os.environ.get(KEEP_YNN_ENV_VAR, "") not in ("", "0")
         or _jaxlib_version() < FIRST_JAXLIB
-        or xla_bridge.backends_are_initialized()
     ):
+        return False
+    import jax._src.xla_bridge as xla_bridge  # public JAX cannot tell whether its backend has started
+
+    if xla_bridge.backends_are_initialized():
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {FLAG}=".strip()
     return True
